@@ -1,0 +1,25 @@
+//! The 2D laser scan: the one scan type shared by the simulated LiDAR, the RPLIDAR driver and the
+//! detector.
+
+/// Most points one revolution may hold (an RPLIDAR A1 in express mode gives about 1,450 at 5.5 Hz).
+pub const MAX_SCAN_POINTS: usize = 2048;
+
+/// One range reading in the laser frame (REP-103: x forward, y left, angles counter-clockwise).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct ScanPoint {
+    /// Bearing of the beam, counter-clockwise from the laser's x axis, in [0, 2 pi).
+    pub angle_rad: f32,
+    /// Measured range; 0 means no return (what the RPLIDAR reports for a dropout or out of range).
+    pub range_m: f32,
+    /// Signal quality as the device reports it (0-63 on an A1; the simulator writes 47 for a return).
+    pub quality: u8,
+}
+
+/// One full revolution of the laser.
+#[derive(Clone, Debug, Default)]
+pub struct Scan {
+    /// Time of the revolution's first point, in seconds on the producer's clock.
+    pub stamp_s: f64,
+    /// The readings in the order they were measured.
+    pub points: heapless::Vec<ScanPoint, MAX_SCAN_POINTS>,
+}
