@@ -2,5 +2,7 @@
 
 pub mod config;
 pub mod lidar;
+pub mod render;
+pub mod trace;
 
 pub use config::ConfigError;
