@@ -1,0 +1,449 @@
+//! Dynamically-tuned adaptive conformal inference (stage 4; sonic-reference D.1-D.5, Part 1a "DtACI";
+//! Gibbs and Candès, "Conformal inference for online prediction with arbitrary distribution shifts").
+//!
+//! For every person and every horizon h = 1..5 a learner keeps M = 3 experts, each an adaptive
+//! conformal threshold q_k with its own step size gamma_k. The output radius delta_hat_{h} is the
+//! threshold of one expert drawn at random from the experts' weights; the weights favour experts
+//! with a small pinball loss. Target: the true position lies within delta_hat of the prediction
+//! with probability 1 - alpha = 0.9.
+//!
+//! State lifecycle (Part 1b): a person's learners are created the first time its track appears,
+//! dropped the first step it is absent, and a horizon is scored only when the track was measured in
+//! every step since the prediction being scored was made, so no score ever spans a visibility gap
+//! (the reference scores against predictions from before the gap, D.5). Memory is bounded: per
+//! person, 5 learners and the last 5 predictions (the reference's logs grow forever, D.1, H.4).
+//!
+//! Capacity: [`MAX_TRACKS`] people. A person beyond it gets the initial radii q0 and learns
+//! nothing until a slot frees up. The expert draws come from one seeded `ChaCha8Rng`, consumed in
+//! input order, so equal inputs give equal outputs.
+
+use nalgebra::Vector2;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, check_range};
+use crate::predict::{PRED_STEPS, PredictionSet};
+use crate::track::MAX_TRACKS;
+
+/// Number of experts M per learner (D.1: gamma = 0.05, 0.1, 0.2).
+pub const EXPERTS: usize = 3;
+
+/// Settings of [`DtAci`]; the defaults are the reference's (D.1).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DtAciConfig {
+    /// Miscoverage target alpha (0.1: 90% coverage).
+    pub alpha: f64,
+    /// Step sizes gamma_k of the experts.
+    pub gammas: [f64; EXPERTS],
+    /// Weight mixing sigma (1/1000).
+    pub sigma: f64,
+    /// Learning rate eta of the exponential weights (2.72).
+    pub eta: f64,
+    /// Initial threshold q0 for horizons 1..5, metres (h / 10).
+    pub initial_m: [f64; PRED_STEPS],
+    /// Seed of the expert-draw RNG.
+    pub seed: u64,
+}
+
+impl Default for DtAciConfig {
+    fn default() -> Self {
+        Self {
+            alpha: 0.1,
+            gammas: [0.05, 0.1, 0.2],
+            sigma: 1e-3,
+            eta: 2.72,
+            initial_m: [0.1, 0.2, 0.3, 0.4, 0.5],
+            seed: 0,
+        }
+    }
+}
+
+impl DtAciConfig {
+    /// Checks every field; the error names the first bad one.
+    pub fn validate(&self) -> Result<(), Error> {
+        check_range("dtaci.alpha", self.alpha, 1e-6, 1.0 - 1e-6, "(0, 1)")?;
+        const GAMMA_FIELDS: [&str; EXPERTS] =
+            ["dtaci.gammas[0]", "dtaci.gammas[1]", "dtaci.gammas[2]"];
+        for (g, field) in self.gammas.iter().zip(GAMMA_FIELDS) {
+            check_range(field, *g, 0.0, 10.0, "[0, 10] m")?;
+        }
+        check_range("dtaci.sigma", self.sigma, 0.0, 1.0, "[0, 1]")?;
+        check_range("dtaci.eta", self.eta, 0.0, 1e3, "[0, 1000]")?;
+        const Q0_FIELDS: [&str; PRED_STEPS] = [
+            "dtaci.initial_m[0]",
+            "dtaci.initial_m[1]",
+            "dtaci.initial_m[2]",
+            "dtaci.initial_m[3]",
+            "dtaci.initial_m[4]",
+        ];
+        for (q, field) in self.initial_m.iter().zip(Q0_FIELDS) {
+            check_range(field, *q, 0.0, 100.0, "[0, 100] m")?;
+        }
+        Ok(())
+    }
+}
+
+/// One horizon's learner: M experts with thresholds and weights (D.1).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Learner {
+    /// Threshold q_k of each expert, metres.
+    pub q: [f64; EXPERTS],
+    /// Weight w_k of each expert (normalised to sum 1 after the first update).
+    pub w: [f64; EXPERTS],
+    /// The expert whose threshold is currently issued.
+    pub expert: usize,
+    /// Whether any score has been observed yet.
+    pub scored: bool,
+}
+
+impl Learner {
+    /// A fresh learner: every q_k = q0, w = 1, a uniformly drawn expert (D.1).
+    pub fn new(q0: f64, rng: &mut impl Rng) -> Self {
+        Self {
+            q: [q0; EXPERTS],
+            w: [1.0; EXPERTS],
+            expert: rng.random_range(0..EXPERTS),
+            scored: false,
+        }
+    }
+
+    /// The issued radius (D.2): q0 until the first score, then the current expert's threshold.
+    pub fn predict(&self, q0: f64) -> f64 {
+        if self.scored { self.q[self.expert] } else { q0 }
+    }
+
+    /// Update with a realised score s (D.3), using the thresholds from before the update.
+    pub fn update(&mut self, s: f64, cfg: &DtAciConfig, rng: &mut impl Rng) {
+        if !s.is_finite() {
+            return;
+        }
+        let alpha = cfg.alpha;
+        // Pinball loss: l_k = alpha u - min(u, 0), u = s - q_k.
+        let mut loss = [0.0; EXPERTS];
+        for (l, q) in loss.iter_mut().zip(self.q) {
+            let u = s - q;
+            *l = alpha * u - u.min(0.0);
+        }
+        // Threshold update: q_k <- q_k + gamma_k (1 - alpha) if q_k < s, else q_k - gamma_k alpha.
+        for (q, g) in self.q.iter_mut().zip(cfg.gammas) {
+            *q += if *q < s {
+                g * (1.0 - alpha)
+            } else {
+                -g * alpha
+            };
+        }
+        // Exponential weights: w_bar_k = w_k exp(-eta l_k). Subtracting the smallest loss scales
+        // every w_bar_k by the same factor, which the normalisation below removes; it keeps the
+        // exponentials from underflowing to 0/0 after a huge score.
+        let l_min = loss.iter().copied().fold(f64::INFINITY, f64::min);
+        let mut w_bar = [0.0; EXPERTS];
+        for k in 0..EXPERTS {
+            w_bar[k] = self.w[k] * (-cfg.eta * (loss[k] - l_min)).exp();
+        }
+        let sum_bar: f64 = w_bar.iter().sum();
+        // w'_k = (1 - sigma) w_bar_k / sum(w_bar) + sigma / M; p = w' / sum(w').
+        let m = EXPERTS as f64;
+        let mut w_new = [1.0 / m; EXPERTS];
+        if sum_bar > 0.0 && sum_bar.is_finite() {
+            for k in 0..EXPERTS {
+                w_new[k] = (1.0 - cfg.sigma) * w_bar[k] / sum_bar + cfg.sigma / m;
+            }
+        }
+        let sum_new: f64 = w_new.iter().sum();
+        // Draw the next expert from the categorical distribution p (D.3: not a weighted mean).
+        let u = rng.random::<f64>() * sum_new;
+        let mut acc = 0.0;
+        self.expert = EXPERTS - 1;
+        for (k, w) in w_new.iter().enumerate() {
+            acc += w;
+            if u < acc {
+                self.expert = k;
+                break;
+            }
+        }
+        self.w = w_new;
+        self.scored = true;
+    }
+}
+
+/// A person's DtACI state: one learner per horizon and the recent predictions to score.
+#[derive(Clone, Copy, Debug)]
+struct PersonState {
+    id: u64,
+    learners: [Learner; PRED_STEPS],
+    /// `history[i]` = the prediction made `i + 1` steps ago is at `(head + PRED_STEPS - 1 - i) %
+    /// PRED_STEPS`; only the last `run` entries are valid.
+    history: [[Vector2<f64>; PRED_STEPS]; PRED_STEPS],
+    head: usize,
+    /// Consecutive measured steps whose predictions are in `history` (at most K).
+    run: usize,
+    seen: bool,
+}
+
+/// The DtACI radii of one person for horizons 1..5 (unclipped; the observation and the cost clip
+/// them to [0, 1], D.2).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PersonRadii {
+    /// The track's identity.
+    pub id: u64,
+    /// delta_hat_{h,k} for k = 1..5, metres.
+    pub radii_m: [f64; PRED_STEPS],
+}
+
+/// The radii of one step, in the order of the prediction set they were computed for.
+#[derive(Clone, Debug, Default)]
+pub struct RadiusSet {
+    /// One entry per person of the prediction set.
+    pub people: heapless::Vec<PersonRadii, MAX_TRACKS>,
+}
+
+/// DtACI for every tracked person (see the module documentation).
+#[derive(Clone, Debug)]
+pub struct DtAci {
+    config: DtAciConfig,
+    rng: ChaCha8Rng,
+    states: heapless::Vec<PersonState, MAX_TRACKS>,
+}
+
+impl DtAci {
+    /// Validates `config` and seeds the expert-draw RNG with `config.seed`.
+    pub fn new(config: &DtAciConfig) -> Result<Self, Error> {
+        config.validate()?;
+        Ok(Self {
+            config: *config,
+            rng: ChaCha8Rng::seed_from_u64(config.seed),
+            states: heapless::Vec::new(),
+        })
+    }
+
+    /// Drops every person's state (new episode) and reseeds the RNG with `seed`.
+    pub fn reset(&mut self, seed: u64) {
+        self.states.clear();
+        self.rng = ChaCha8Rng::seed_from_u64(seed);
+    }
+
+    /// The learners of person `id`, if it has state.
+    pub fn learners(&self, id: u64) -> Option<&[Learner; PRED_STEPS]> {
+        self.states.iter().find(|s| s.id == id).map(|s| &s.learners)
+    }
+
+    /// One step: scores each measured person's past predictions against its current position
+    /// (D.3/D.4: update first), stores the new predictions, then issues the radii (D.2).
+    pub fn step(&mut self, predictions: &PredictionSet, out: &mut RadiusSet) {
+        let cfg = self.config;
+        for s in self.states.iter_mut() {
+            s.seen = false;
+        }
+        out.people.clear();
+        for p in &predictions.people {
+            let idx = match self.states.iter().position(|s| s.id == p.id) {
+                Some(i) => Some(i),
+                None => {
+                    let rng = &mut self.rng;
+                    let learners = core::array::from_fn(|h| Learner::new(cfg.initial_m[h], rng));
+                    let state = PersonState {
+                        id: p.id,
+                        learners,
+                        history: [[Vector2::zeros(); PRED_STEPS]; PRED_STEPS],
+                        head: 0,
+                        run: 0,
+                        seen: false,
+                    };
+                    self.states.push(state).ok().map(|()| self.states.len() - 1)
+                }
+            };
+            let Some(idx) = idx else {
+                // Over capacity: initial radii, no learning.
+                let _ = out.people.push(PersonRadii {
+                    id: p.id,
+                    radii_m: cfg.initial_m,
+                });
+                continue;
+            };
+            let state = &mut self.states[idx];
+            if state.seen {
+                // The same id twice in one input: the first entry decides.
+                continue;
+            }
+            state.seen = true;
+            let pos_ok = p.pos.x.is_finite() && p.pos.y.is_finite();
+            if p.observed && pos_ok {
+                // Score horizon h against the prediction made h steps ago (D.3), only if every
+                // step since then was measured (Part 1b: no score across a visibility gap).
+                for h in 1..=state.run {
+                    let slot = (state.head + PRED_STEPS - h) % PRED_STEPS;
+                    let score = (p.pos - state.history[slot][h - 1]).norm();
+                    state.learners[h - 1].update(score, &cfg, &mut self.rng);
+                }
+                state.history[state.head] = p.future;
+                state.head = (state.head + 1) % PRED_STEPS;
+                state.run = (state.run + 1).min(PRED_STEPS);
+            } else {
+                // A gap: no prediction made before it may be scored after it.
+                state.run = 0;
+            }
+            let radii_m = core::array::from_fn(|h| state.learners[h].predict(cfg.initial_m[h]));
+            let _ = out.people.push(PersonRadii { id: p.id, radii_m });
+        }
+        // A person absent from this step's input has died: drop its state.
+        self.states.retain(|s| s.seen);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::predict::PersonPrediction;
+
+    fn person(id: u64, pos: Vector2<f64>, vel: Vector2<f64>, observed: bool) -> PersonPrediction {
+        PersonPrediction {
+            id,
+            pos,
+            radius_m: 0.3,
+            observed,
+            reported: observed,
+            future: core::array::from_fn(|k| pos + vel * (0.25 * (k + 1) as f64)),
+        }
+    }
+
+    #[test]
+    fn fresh_person_gets_initial_radii() {
+        let mut d = DtAci::new(&DtAciConfig::default()).unwrap();
+        let mut set = PredictionSet::default();
+        set.people
+            .push(person(1, Vector2::zeros(), Vector2::zeros(), true))
+            .unwrap();
+        let mut out = RadiusSet::default();
+        d.step(&set, &mut out);
+        assert_eq!(out.people[0].radii_m, [0.1, 0.2, 0.3, 0.4, 0.5]);
+    }
+
+    #[test]
+    fn threshold_and_loss_follow_d3() {
+        let cfg = DtAciConfig::default();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let mut l = Learner::new(0.1, &mut rng);
+        l.update(0.3, &cfg, &mut rng);
+        // q < s for every expert: q <- q + gamma (1 - alpha).
+        for (q, g) in l.q.iter().zip(cfg.gammas) {
+            assert!((q - (0.1 + g * 0.9)).abs() < 1e-12);
+        }
+        // Equal losses (all q equal): weights stay uniform.
+        for w in l.w {
+            assert!((w - 1.0 / 3.0).abs() < 1e-12);
+        }
+        l.update(0.0, &cfg, &mut rng);
+        // Now q > s: q <- q - gamma alpha; the expert with the smallest threshold has the smallest
+        // loss (1 - alpha) q and gains weight.
+        assert!((l.q[0] - (0.1 + 0.05 * 0.9 - 0.05 * 0.1)).abs() < 1e-12);
+        assert!(l.w[0] > l.w[1] && l.w[1] > l.w[2]);
+        assert!((l.w.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+    }
+
+    #[test]
+    fn huge_score_does_not_poison_the_weights() {
+        let cfg = DtAciConfig::default();
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        let mut l = Learner::new(0.1, &mut rng);
+        l.q = [0.0, 5.0, 1e4];
+        l.update(1e6, &cfg, &mut rng);
+        assert!(l.w.iter().all(|w| w.is_finite() && *w > 0.0));
+    }
+
+    /// A walker whose true motion deviates from the CV prediction by a fixed-size noise: the issued
+    /// radius covers about 90% of the scores per horizon.
+    #[test]
+    fn coverage_approaches_ninety_percent() {
+        let mut d = DtAci::new(&DtAciConfig::default()).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let mut set = PredictionSet::default();
+        let mut out = RadiusSet::default();
+        let mut pos = Vector2::zeros();
+        let mut vel = Vector2::new(1.0, 0.0);
+        let mut issued: Vec<[f64; PRED_STEPS]> = Vec::new();
+        let mut preds: Vec<[Vector2<f64>; PRED_STEPS]> = Vec::new();
+        let mut positions = Vec::new();
+        for _ in 0..4000 {
+            set.people.clear();
+            let p = person(1, pos, vel, true);
+            set.people.push(p).unwrap();
+            d.step(&set, &mut out);
+            issued.push(out.people[0].radii_m);
+            preds.push(p.future);
+            positions.push(pos);
+            // Random-walk velocity: the CV prediction is wrong by a growing amount per horizon.
+            vel += Vector2::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5) * 0.4;
+            vel = vel.cap_magnitude(1.5);
+            pos += vel * 0.25;
+        }
+        for h in 1..=PRED_STEPS {
+            let (mut covered, mut n) = (0, 0);
+            for t in 500..positions.len() - h {
+                n += 1;
+                if (positions[t + h] - preds[t][h - 1]).norm() <= issued[t][h - 1] {
+                    covered += 1;
+                }
+            }
+            let c = covered as f64 / n as f64;
+            assert!((c - 0.9).abs() < 0.03, "horizon {h}: coverage {c}");
+        }
+    }
+
+    #[test]
+    fn gap_stops_scoring_and_absence_drops_state() {
+        let mut d = DtAci::new(&DtAciConfig::default()).unwrap();
+        let mut set = PredictionSet::default();
+        let mut out = RadiusSet::default();
+        let step = |d: &mut DtAci, set: &mut PredictionSet, out: &mut RadiusSet, observed: bool| {
+            set.people.clear();
+            set.people
+                .push(person(1, Vector2::zeros(), Vector2::zeros(), observed))
+                .unwrap();
+            d.step(set, out);
+        };
+        step(&mut d, &mut set, &mut out, true);
+        step(&mut d, &mut set, &mut out, true);
+        assert!(d.learners(1).unwrap()[0].scored && !d.learners(1).unwrap()[1].scored);
+        step(&mut d, &mut set, &mut out, false);
+        step(&mut d, &mut set, &mut out, true);
+        // After the gap only one measured step exists: horizon 2 still unscored.
+        assert!(!d.learners(1).unwrap()[1].scored);
+        step(&mut d, &mut set, &mut out, true);
+        assert!(
+            !d.learners(1).unwrap()[1].scored,
+            "needs predictions from 2 measured steps after the gap"
+        );
+        step(&mut d, &mut set, &mut out, true);
+        assert!(d.learners(1).unwrap()[1].scored);
+        set.people.clear();
+        d.step(&set, &mut out);
+        assert!(d.learners(1).is_none(), "state dropped when the track dies");
+    }
+
+    #[test]
+    fn same_seed_same_radii() {
+        let run = || {
+            let mut d = DtAci::new(&DtAciConfig {
+                seed: 9,
+                ..Default::default()
+            })
+            .unwrap();
+            let mut set = PredictionSet::default();
+            let mut out = RadiusSet::default();
+            let mut trace = Vec::new();
+            for k in 0..50 {
+                set.people.clear();
+                let pos = Vector2::new((k as f64 * 0.7).sin(), 0.0);
+                set.people
+                    .push(person(1, pos, Vector2::new(0.5, 0.0), true))
+                    .unwrap();
+                d.step(&set, &mut out);
+                trace.push(out.people[0].radii_m);
+            }
+            trace
+        };
+        assert_eq!(run(), run());
+    }
+}

@@ -1,0 +1,347 @@
+//! The policy observation (stage 5; sonic-reference B.1-B.4): the one definition of the layout that
+//! the trainer, the simulator and the daemon share.
+//!
+//! Flat layout, [`OBS_LEN`] = 350 `f32` values ([`Observation::as_flat`]):
+//!
+//! | offset | length | content |
+//! |---|---|---|
+//! | 0 | 9 | robot: [vx, vy, px, py, r, gx, gy, v_pref, theta] (B.4: temporal_edges ++ robot_node), world frame, theta = pi/2 |
+//! | 9 | 20 x 17 | per human, nearest first: [x0, y0, x1, y1, ..., x5, y5] (current then 5 predicted positions minus the robot's current position, world axes) ++ [s1..s5] DtACI radii clipped to [0, 1] |
+//! | 349 | 1 | detected_human_num |
+//!
+//! Rows beyond the reported humans hold 15 in the 12 position slots and 0 in the 5 score slots
+//! (B.1, B.3). Sorting is by the norm of the current relative position (B.2). With more than 20
+//! reported humans the 20 nearest are kept.
+//!
+//! `detected_human_num` with nobody reported: 1, as in the reference simulator (B.1), so the first
+//! (all-15) row counts as valid. This is the input the policy was trained on for an empty
+//! neighbourhood; the robot reference sends 0, which masks every attention key and gives NaN (H.5).
+//!
+//! theta is always pi/2: the holonomic robot's heading is never updated in training (A.4), and the
+//! robot reference's yaw is a sim-to-real gap (J.20).
+
+use core::f64::consts::FRAC_PI_2;
+
+use nalgebra::Vector2;
+use serde::{Deserialize, Serialize};
+
+use crate::dtaci::RadiusSet;
+use crate::error::{Error, check_range};
+use crate::predict::{PRED_STEPS, PredictionSet};
+use crate::track::MAX_TRACKS;
+
+/// Version of the layout below; bump it on any change so that a policy trained on another layout
+/// is refused.
+pub const OBSERVATION_LAYOUT_VERSION: u32 = 1;
+/// Robot features (B.4).
+pub const ROBOT_FEATURES: usize = 9;
+/// Human rows (B.1: max_human_num 20).
+pub const MAX_HUMANS: usize = 20;
+/// Position slots per human row: current + K predicted, x and y interleaved.
+pub const HUMAN_POSITION_FEATURES: usize = 2 * (PRED_STEPS + 1);
+/// Features per human row (12 positions + 5 scores).
+pub const HUMAN_FEATURES: usize = HUMAN_POSITION_FEATURES + PRED_STEPS;
+/// Offset of the first human row in the flat layout.
+pub const HUMANS_OFFSET: usize = ROBOT_FEATURES;
+/// Offset of detected_human_num in the flat layout.
+pub const DETECTED_OFFSET: usize = HUMANS_OFFSET + MAX_HUMANS * HUMAN_FEATURES;
+/// Length of the flat observation.
+pub const OBS_LEN: usize = DETECTED_OFFSET + 1;
+/// Value of the position slots of a missing human (B.1).
+pub const MISSING_POSITION: f32 = 15.0;
+/// Value of the score slots of a missing human (B.3).
+pub const MISSING_SCORE: f32 = 0.0;
+/// The robot's heading in the observation (A.4).
+pub const ROBOT_THETA: f32 = FRAC_PI_2 as f32;
+
+/// The observation as plain data (`repr(C)`: robot, then rows, then the count, no padding).
+#[repr(C)]
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Observation {
+    /// [vx, vy, px, py, r, gx, gy, v_pref, theta].
+    pub robot: [f32; ROBOT_FEATURES],
+    /// Human rows, nearest first.
+    pub humans: [[f32; HUMAN_FEATURES]; MAX_HUMANS],
+    /// Number of valid rows for the attention masks (at least 1, see the module documentation).
+    pub detected_human_num: f32,
+}
+
+impl Default for Observation {
+    fn default() -> Self {
+        let mut row = [MISSING_SCORE; HUMAN_FEATURES];
+        row[..HUMAN_POSITION_FEATURES].fill(MISSING_POSITION);
+        Self {
+            robot: [0.0; ROBOT_FEATURES],
+            humans: [row; MAX_HUMANS],
+            detected_human_num: 1.0,
+        }
+    }
+}
+
+impl Observation {
+    /// The flat layout of the module documentation.
+    pub fn as_flat(&self) -> [f32; OBS_LEN] {
+        let mut flat = [0.0; OBS_LEN];
+        flat[..ROBOT_FEATURES].copy_from_slice(&self.robot);
+        for (i, row) in self.humans.iter().enumerate() {
+            let start = HUMANS_OFFSET + i * HUMAN_FEATURES;
+            flat[start..start + HUMAN_FEATURES].copy_from_slice(row);
+        }
+        flat[DETECTED_OFFSET] = self.detected_human_num;
+        flat
+    }
+}
+
+/// The robot's own state, world frame.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct RobotState {
+    /// Position.
+    pub pos: Vector2<f64>,
+    /// Velocity: in the simulator, the clipped action of the last step (B.1 temporal_edges).
+    pub vel: Vector2<f64>,
+    /// Goal position.
+    pub goal: Vector2<f64>,
+}
+
+/// Settings of the [`ObservationBuilder`]: the robot constants that the observation carries.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ObservationConfig {
+    /// Robot radius r (A.1: 0.3 m).
+    pub robot_radius_m: f64,
+    /// Robot preferred speed v_pref (A.1: 1 m/s).
+    pub robot_v_pref_mps: f64,
+}
+
+impl Default for ObservationConfig {
+    fn default() -> Self {
+        Self {
+            robot_radius_m: 0.3,
+            robot_v_pref_mps: 1.0,
+        }
+    }
+}
+
+impl ObservationConfig {
+    /// Checks every field; the error names the first bad one.
+    pub fn validate(&self) -> Result<(), Error> {
+        check_range(
+            "observation.robot_radius_m",
+            self.robot_radius_m,
+            0.0,
+            5.0,
+            "[0, 5] m",
+        )?;
+        check_range(
+            "observation.robot_v_pref_mps",
+            self.robot_v_pref_mps,
+            0.0,
+            10.0,
+            "[0, 10] m/s",
+        )
+    }
+}
+
+/// What the builder reads.
+#[derive(Clone, Copy, Debug)]
+pub struct ObservationInput<'a> {
+    /// The robot.
+    pub robot: RobotState,
+    /// Everyone tracked; only entries with `reported` set become rows.
+    pub predictions: &'a PredictionSet,
+    /// DtACI radii, in the order of `predictions`; a missing or mismatched entry gives scores 0.
+    pub radii: &'a RadiusSet,
+}
+
+/// Builds [`Observation`]s (see the module documentation).
+#[derive(Clone, Debug)]
+pub struct ObservationBuilder {
+    config: ObservationConfig,
+    /// (distance, index into the prediction set) of the reported humans.
+    order: heapless::Vec<(f64, usize), MAX_TRACKS>,
+}
+
+impl ObservationBuilder {
+    /// Validates `config`.
+    pub fn new(config: &ObservationConfig) -> Result<Self, Error> {
+        config.validate()?;
+        Ok(Self {
+            config: *config,
+            order: heapless::Vec::new(),
+        })
+    }
+
+    /// Writes the observation of `input` into `out`.
+    pub fn step(&mut self, input: &ObservationInput<'_>, out: &mut Observation) {
+        let r = &input.robot;
+        out.robot = [
+            r.vel.x as f32,
+            r.vel.y as f32,
+            r.pos.x as f32,
+            r.pos.y as f32,
+            self.config.robot_radius_m as f32,
+            r.goal.x as f32,
+            r.goal.y as f32,
+            self.config.robot_v_pref_mps as f32,
+            ROBOT_THETA,
+        ];
+        self.order.clear();
+        for (i, p) in input.predictions.people.iter().enumerate() {
+            let d = (p.pos - r.pos).norm();
+            if p.reported && d.is_finite() {
+                let _ = self.order.push((d, i));
+            }
+        }
+        // Insertion sort: stable, allocation-free, and n <= 64.
+        for i in 1..self.order.len() {
+            let mut j = i;
+            while j > 0 && self.order[j - 1].0 > self.order[j].0 {
+                self.order.swap(j - 1, j);
+                j -= 1;
+            }
+        }
+        *out = Observation {
+            robot: out.robot,
+            ..Observation::default()
+        };
+        let rows = self.order.len().min(MAX_HUMANS);
+        for (row, &(_, i)) in out.humans.iter_mut().zip(self.order.iter()) {
+            let p = &input.predictions.people[i];
+            let rel = p.pos - r.pos;
+            row[0] = rel.x as f32;
+            row[1] = rel.y as f32;
+            for (k, f) in p.future.iter().enumerate() {
+                let rel = f - r.pos;
+                // A non-finite prediction falls back to the current position (B.2 "stationary").
+                let rel = if rel.x.is_finite() && rel.y.is_finite() {
+                    rel
+                } else {
+                    p.pos - r.pos
+                };
+                row[2 + 2 * k] = rel.x as f32;
+                row[3 + 2 * k] = rel.y as f32;
+            }
+            if let Some(radii) = input.radii.people.get(i).filter(|q| q.id == p.id) {
+                for (k, s) in radii.radii_m.iter().enumerate() {
+                    // D.2: the caller clips to [0, 1]; NaN becomes 0.
+                    row[HUMAN_POSITION_FEATURES + k] = if s.is_finite() {
+                        s.clamp(0.0, 1.0) as f32
+                    } else {
+                        0.0
+                    };
+                }
+            }
+        }
+        out.detected_human_num = rows.max(1) as f32;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::dtaci::PersonRadii;
+    use crate::predict::PersonPrediction;
+
+    fn pp(id: u64, x: f64, y: f64, reported: bool) -> PersonPrediction {
+        let pos = Vector2::new(x, y);
+        PersonPrediction {
+            id,
+            pos,
+            radius_m: 0.3,
+            observed: true,
+            reported,
+            future: core::array::from_fn(|k| pos + Vector2::new(0.1 * (k + 1) as f64, 0.0)),
+        }
+    }
+
+    #[test]
+    fn layout_constants_match_b4() {
+        assert_eq!(OBS_LEN, 9 + 20 * 17 + 1);
+        assert_eq!(core::mem::size_of::<Observation>(), OBS_LEN * 4);
+    }
+
+    #[test]
+    fn rows_are_sorted_relative_and_padded() {
+        let mut b = ObservationBuilder::new(&ObservationConfig::default()).unwrap();
+        let mut preds = PredictionSet::default();
+        preds.people.push(pp(1, 4.0, 1.0, true)).unwrap();
+        preds.people.push(pp(2, 1.5, 1.0, true)).unwrap();
+        preds.people.push(pp(3, 1.1, 1.0, false)).unwrap();
+        let mut radii = RadiusSet::default();
+        for id in 1..=3 {
+            radii
+                .people
+                .push(PersonRadii {
+                    id,
+                    radii_m: [0.1, 0.5, 1.5, -0.2, f64::NAN],
+                })
+                .unwrap();
+        }
+        let robot = RobotState {
+            pos: Vector2::new(1.0, 1.0),
+            vel: Vector2::new(0.2, -0.1),
+            goal: Vector2::new(5.0, 5.0),
+        };
+        let mut obs = Observation::default();
+        b.step(
+            &ObservationInput {
+                robot,
+                predictions: &preds,
+                radii: &radii,
+            },
+            &mut obs,
+        );
+        assert_eq!(
+            obs.robot,
+            [0.2, -0.1, 1.0, 1.0, 0.3, 5.0, 5.0, 1.0, ROBOT_THETA]
+        );
+        assert_eq!(obs.detected_human_num, 2.0);
+        // Nearest reported first: id 2 at (0.5, 0), then id 1 at (3, 0); id 3 is not reported.
+        assert_eq!(obs.humans[0][..4], [0.5, 0.0, 0.6, 0.0]);
+        assert_eq!(obs.humans[1][0], 3.0);
+        assert!((obs.humans[1][10] - 3.5).abs() < 1e-6, "x5 = 3 + 0.5");
+        assert_eq!(obs.humans[0][12..], [0.1, 0.5, 1.0, 0.0, 0.0]);
+        for row in &obs.humans[2..] {
+            assert!(row[..12].iter().all(|&v| v == 15.0) && row[12..].iter().all(|&v| v == 0.0));
+        }
+        let flat = obs.as_flat();
+        assert_eq!(flat[HUMANS_OFFSET + HUMAN_FEATURES], 3.0);
+        assert_eq!(flat[DETECTED_OFFSET], 2.0);
+    }
+
+    #[test]
+    fn nobody_detected_counts_one_padding_row() {
+        let mut b = ObservationBuilder::new(&ObservationConfig::default()).unwrap();
+        let mut obs = Observation::default();
+        let input = ObservationInput {
+            robot: RobotState::default(),
+            predictions: &PredictionSet::default(),
+            radii: &RadiusSet::default(),
+        };
+        b.step(&input, &mut obs);
+        assert_eq!(obs.detected_human_num, 1.0);
+        assert!(obs.humans.iter().all(|r| r[0] == 15.0));
+    }
+
+    #[test]
+    fn more_than_twenty_keeps_the_nearest() {
+        let mut b = ObservationBuilder::new(&ObservationConfig::default()).unwrap();
+        let mut preds = PredictionSet::default();
+        for i in 0..30 {
+            preds
+                .people
+                .push(pp(i, 30.0 - i as f64, 0.0, true))
+                .unwrap();
+        }
+        let mut obs = Observation::default();
+        let input = ObservationInput {
+            robot: RobotState::default(),
+            predictions: &preds,
+            radii: &RadiusSet::default(),
+        };
+        b.step(&input, &mut obs);
+        assert_eq!(obs.detected_human_num, 20.0);
+        assert_eq!(obs.humans[0][0], 1.0);
+        assert_eq!(obs.humans[19][0], 20.0);
+    }
+}

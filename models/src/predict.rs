@@ -1,0 +1,143 @@
+//! Trajectory prediction (stage 3; paper "Predictor", sonic-reference A.13).
+//!
+//! The [`Predictor`] trait takes the live tracks and writes [`PRED_STEPS`] future positions per
+//! person; [`ConstantVelocity`] implements the paper's constant-velocity predictor
+//! p_{h,k} = p_h + k dt v_h, k = 1..K (K = 5, dt = 0.25 s). A learned predictor (GST as ONNX) will
+//! implement the same trait.
+
+use nalgebra::Vector2;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Error, check_range};
+use crate::track::{MAX_TRACKS, TrackSet};
+
+/// Number of predicted steps K (sonic-reference A.1: 5 steps, 0.25 s apart).
+pub const PRED_STEPS: usize = 5;
+
+/// One person's current state and predicted future (world frame).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct PersonPrediction {
+    /// The track's identity.
+    pub id: u64,
+    /// Current position.
+    pub pos: Vector2<f64>,
+    /// Radius of the person (for the cost).
+    pub radius_m: f64,
+    /// Whether the position was measured this step (DtACI scores only measured positions).
+    pub observed: bool,
+    /// Whether the person is reported to the policy (visible).
+    pub reported: bool,
+    /// Predicted positions at t + k dt, k = 1..K.
+    pub future: [Vector2<f64>; PRED_STEPS],
+}
+
+/// The predictions of one step, one per live track, in the tracks' order.
+#[derive(Clone, Debug, Default)]
+pub struct PredictionSet {
+    /// Stamp of the tracks.
+    pub stamp_s: f64,
+    /// One entry per live track.
+    pub people: heapless::Vec<PersonPrediction, MAX_TRACKS>,
+}
+
+/// A trajectory predictor: tracks in, K future positions per track out.
+pub trait Predictor {
+    /// Predicts every track of `tracks` into `out` (cleared first, same order as the tracks).
+    fn step(&mut self, tracks: &TrackSet, out: &mut PredictionSet);
+}
+
+/// Settings of the [`ConstantVelocity`] predictor.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PredictorConfig {
+    /// Time between predicted steps (sonic-reference A.1: 0.25 s).
+    pub step_dt_s: f64,
+}
+
+impl Default for PredictorConfig {
+    fn default() -> Self {
+        Self { step_dt_s: 0.25 }
+    }
+}
+
+impl PredictorConfig {
+    /// Checks every field; the error names the first bad one.
+    pub fn validate(&self) -> Result<(), Error> {
+        check_range(
+            "predictor.step_dt_s",
+            self.step_dt_s,
+            1e-3,
+            10.0,
+            "[0.001, 10] s",
+        )
+    }
+}
+
+/// The constant-velocity predictor.
+#[derive(Clone, Debug)]
+pub struct ConstantVelocity {
+    config: PredictorConfig,
+}
+
+impl ConstantVelocity {
+    /// Validates `config`.
+    pub fn new(config: &PredictorConfig) -> Result<Self, Error> {
+        config.validate()?;
+        Ok(Self { config: *config })
+    }
+}
+
+impl Predictor for ConstantVelocity {
+    fn step(&mut self, tracks: &TrackSet, out: &mut PredictionSet) {
+        out.stamp_s = tracks.stamp_s;
+        out.people.clear();
+        for t in &tracks.tracks {
+            let mut future = [Vector2::zeros(); PRED_STEPS];
+            for (k, f) in future.iter_mut().enumerate() {
+                // Paper: p_{h,k} = p_h + k dt v_h.
+                *f = t.pos + t.vel * ((k + 1) as f64 * self.config.step_dt_s);
+            }
+            let _ = out.people.push(PersonPrediction {
+                id: t.id,
+                pos: t.pos,
+                radius_m: t.radius_m,
+                observed: t.observed,
+                reported: t.reported,
+                future,
+            });
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::track::Track;
+
+    #[test]
+    fn walks_on_at_constant_velocity() {
+        let mut p = ConstantVelocity::new(&PredictorConfig::default()).unwrap();
+        let mut tracks = TrackSet::default();
+        tracks
+            .tracks
+            .push(Track {
+                id: 7,
+                pos: Vector2::new(1.0, 2.0),
+                vel: Vector2::new(0.4, -1.0),
+                ..Default::default()
+            })
+            .unwrap();
+        let mut out = PredictionSet::default();
+        p.step(&tracks, &mut out);
+        let f = out.people[0].future;
+        assert_eq!(out.people[0].id, 7);
+        assert!((f[0] - Vector2::new(1.1, 1.75)).norm() < 1e-12);
+        assert!((f[4] - Vector2::new(1.5, 0.75)).norm() < 1e-12);
+    }
+
+    #[test]
+    fn rejects_zero_dt() {
+        let err = ConstantVelocity::new(&PredictorConfig { step_dt_s: 0.0 }).unwrap_err();
+        assert!(err.to_string().contains("predictor.step_dt_s"));
+    }
+}

@@ -1,0 +1,82 @@
+//! Hand-made scans for unit tests, benchmarks and the allocation test: exact ray casting against
+//! circles and wall segments, with optional Gaussian-like range noise and dropouts. The simulator's
+//! LiDAR (`sonic_sim::lidar`) is the realistic model; this one exists so that the stages can be
+//! tested without depending on the simulator (which depends on this crate).
+
+use std::f64::consts::TAU;
+
+use nalgebra::Vector2;
+use rand::Rng;
+
+use crate::scan::{MAX_SCAN_POINTS, Scan, ScanPoint};
+
+/// A scene in the laser frame: circles (people, legs) and wall segments.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Scene<'a> {
+    /// Circles as (centre, radius).
+    pub circles: &'a [(Vector2<f64>, f64)],
+    /// Wall segments as (end a, end b).
+    pub walls: &'a [(Vector2<f64>, Vector2<f64>)],
+}
+
+/// Noise of a synthetic scan.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct Noise {
+    /// Range noise standard deviation (approximated by the sum of four uniforms).
+    pub sigma_m: f64,
+    /// Probability that a beam returns nothing.
+    pub dropout_prob: f64,
+}
+
+/// Casts `beams` evenly spaced beams (at most [`MAX_SCAN_POINTS`]) from the laser origin into
+/// `scene` and writes the scan into `out`; beams that hit nothing within `range_max_m` read 0.
+pub fn cast(
+    scene: &Scene<'_>,
+    beams: usize,
+    range_max_m: f64,
+    noise: Noise,
+    rng: &mut impl Rng,
+    stamp_s: f64,
+    out: &mut Scan,
+) {
+    out.stamp_s = stamp_s;
+    out.points.clear();
+    for i in 0..beams.min(MAX_SCAN_POINTS) {
+        let angle = i as f64 * TAU / beams as f64;
+        let dir = Vector2::new(angle.cos(), angle.sin());
+        let mut best = f64::INFINITY;
+        for &(c, r) in scene.circles {
+            // |t dir - c|^2 = r^2 -> t^2 - 2 t (dir.c) + |c|^2 - r^2 = 0, nearest positive root.
+            let b = dir.dot(&c);
+            let disc = b * b - (c.norm_squared() - r * r);
+            if disc >= 0.0 {
+                let t = b - disc.sqrt();
+                if t > 0.0 {
+                    best = best.min(t);
+                }
+            }
+        }
+        for &(a, b) in scene.walls {
+            let e = b - a;
+            let denom = dir.x * e.y - dir.y * e.x;
+            if denom.abs() > 1e-12 {
+                let t = (a.x * e.y - a.y * e.x) / denom;
+                let u = (a.x * dir.y - a.y * dir.x) / denom;
+                if t > 0.0 && (0.0..=1.0).contains(&u) {
+                    best = best.min(t);
+                }
+            }
+        }
+        let mut range = 0.0;
+        if best <= range_max_m && rng.random::<f64>() >= noise.dropout_prob {
+            // Sum of four U(-0.5, 0.5) has variance 1/3: scale to sigma.
+            let z: f64 = (0..4).map(|_| rng.random::<f64>() - 0.5).sum::<f64>() * 3f64.sqrt();
+            range = (best + noise.sigma_m * z).max(0.0);
+        }
+        let _ = out.points.push(ScanPoint {
+            angle_rad: angle as f32,
+            range_m: range as f32,
+            quality: if range > 0.0 { 47 } else { 0 },
+        });
+    }
+}
