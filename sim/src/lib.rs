@@ -2,7 +2,23 @@
 
 pub mod config;
 pub mod lidar;
+pub mod orca;
 pub mod render;
+pub mod social_force;
 pub mod trace;
+pub mod world;
 
 pub use config::ConfigError;
+
+use nalgebra::Vector2;
+
+/// A disc moving in the plane: what one agent knows of another.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Body {
+    /// Centre (world frame).
+    pub pos: Vector2<f64>,
+    /// Velocity.
+    pub vel: Vector2<f64>,
+    /// Radius.
+    pub radius_m: f64,
+}
