@@ -1,8 +1,11 @@
 //! The CrowdNav world of SoNIC in Rust (sonic-reference Part 1b and A.1-A.12).
 
 pub mod config;
+pub mod eval;
 pub mod lidar;
+pub mod metrics;
 pub mod orca;
+pub mod policy;
 pub mod render;
 pub mod social_force;
 pub mod trace;

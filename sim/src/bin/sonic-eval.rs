@@ -1,0 +1,186 @@
+//! `sonic-eval`: the paper's evaluation protocol for a robot policy in a CrowdNav scenario.
+//!
+//! Prints the markdown table row (mean +- std over test seeds), writes every episode to JSON, and
+//! can draw one episode.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::Instant;
+
+use anyhow::Context;
+use clap::Parser;
+use indicatif::{ProgressBar, ProgressStyle};
+use sonic_sim::ConfigError;
+use sonic_sim::eval::{evaluate, trace_episode};
+use sonic_sim::metrics::{TABLE_HEADER, table_row};
+use sonic_sim::policy::{RobotPolicy, baseline};
+use sonic_sim::render::render;
+use sonic_sim::world::{Scenario, WorldConfig};
+
+/// Evaluate a robot policy on the SoNIC test protocol.
+#[derive(Parser, Debug)]
+#[command(version, about)]
+struct Args {
+    /// Robot policy: orca, sf or straight.
+    #[arg(long, default_value = "orca")]
+    policy: String,
+    /// Scenario: in-distribution, rushing or social-force.
+    #[arg(long, default_value = "in-distribution")]
+    scenario: String,
+    /// Humans avoid the robot (they treat it as an agent).
+    #[arg(long)]
+    visible_robot: bool,
+    /// Number of test seeds.
+    #[arg(long, default_value_t = 5)]
+    seeds: u32,
+    /// Episodes per test seed.
+    #[arg(long, default_value_t = 250)]
+    episodes: u32,
+    /// Number of humans (default 20).
+    #[arg(long)]
+    humans: Option<usize>,
+    /// Half-width of the arena in metres (default 6).
+    #[arg(long)]
+    arena_half: Option<f64>,
+    /// World config file (TOML, the fields of `WorldConfig`); command-line options override it.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Where to write the JSON results (default out/<policy>-<scenario>.json).
+    #[arg(long)]
+    json: Option<PathBuf>,
+    /// Worker threads (default: all cores). Results do not depend on it.
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Draw episode EPISODE of test seed 0 to OUT (.png or .svg) instead of evaluating.
+    #[arg(long, num_args = 2, value_names = ["EPISODE", "OUT"])]
+    render: Option<Vec<String>>,
+}
+
+fn main() -> ExitCode {
+    let args = Args::parse();
+    match run(&args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("sonic-eval: {e:#}");
+            // Bad input is a usage error (exit 2); anything else failed while running (exit 1).
+            if e.downcast_ref::<ConfigError>().is_some() {
+                ExitCode::from(2)
+            } else {
+                ExitCode::FAILURE
+            }
+        }
+    }
+}
+
+fn world_config(args: &Args) -> anyhow::Result<WorldConfig> {
+    let mut cfg = match &args.config {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            toml::from_str(&text).map_err(|e| {
+                ConfigError::new(
+                    "config",
+                    path.display(),
+                    format!("a valid world config: {}", e.message()),
+                )
+            })?
+        }
+        None => WorldConfig::default(),
+    };
+    cfg.scenario = Scenario::from_name(&args.scenario)?;
+    cfg.visible_robot |= args.visible_robot;
+    if let Some(n) = args.humans {
+        cfg.humans.count = n;
+    }
+    if let Some(a) = args.arena_half {
+        cfg.arena_half_m = a;
+    }
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+fn policy_factory(name: &str) -> Result<impl Fn() -> Box<dyn RobotPolicy> + Sync, ConfigError> {
+    baseline(name).ok_or_else(|| ConfigError::new("policy", name, "one of orca, sf, straight"))?;
+    let name = name.to_owned();
+    // Checked just above, so every later call succeeds.
+    Ok(move || baseline(&name).unwrap_or_else(|| Box::new(sonic_sim::policy::StraightRobot)))
+}
+
+fn run(args: &Args) -> anyhow::Result<()> {
+    let cfg = world_config(args)?;
+    let make_policy = policy_factory(&args.policy)?;
+    if args.seeds == 0 || args.episodes == 0 {
+        return Err(ConfigError::new(
+            "seeds/episodes",
+            format!("{}/{}", args.seeds, args.episodes),
+            "at least 1 each",
+        )
+        .into());
+    }
+    if let Some(threads) = args.threads {
+        if threads == 0 {
+            return Err(ConfigError::new("threads", 0, "at least 1").into());
+        }
+        rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build_global()?;
+    }
+    if let Some(r) = &args.render {
+        let episode: u32 = r[0].parse().map_err(|_| {
+            ConfigError::new("render EPISODE", &r[0], "an episode index (0, 1, ...)")
+        })?;
+        let out = PathBuf::from(&r[1]);
+        let (metrics, trace) = trace_episode(&cfg, make_policy().as_mut(), episode)?;
+        render(&trace, &out)?;
+        println!(
+            "episode {episode}: {:?} at {:.2} s, path {:.2} m -> {}",
+            metrics.outcome,
+            metrics.time_s,
+            metrics.path_length_m,
+            out.display()
+        );
+        return Ok(());
+    }
+    let total = u64::from(args.seeds) * u64::from(args.episodes);
+    let bar = ProgressBar::new(total).with_style(ProgressStyle::with_template(
+        "{elapsed_precise} [{bar:40}] {pos}/{len} episodes ({per_sec}, eta {eta})",
+    )?);
+    let started = Instant::now();
+    let eval = evaluate(&cfg, &make_policy, args.seeds, args.episodes, &|| {
+        bar.inc(1)
+    })?;
+    let elapsed = started.elapsed().as_secs_f64();
+    bar.finish_and_clear();
+    let scenario = if cfg.visible_robot {
+        format!("{} (visible robot)", cfg.scenario.name())
+    } else {
+        cfg.scenario.name().to_owned()
+    };
+    println!("{TABLE_HEADER}");
+    println!(
+        "{}",
+        table_row(&eval.policy, &scenario, &eval.mean, &eval.std)
+    );
+    let steps: u64 = eval.episodes.iter().map(|e| u64::from(e.steps)).sum();
+    println!(
+        "{total} episodes in {elapsed:.1} s on {} threads: {:.1} episodes/s, {:.0} steps/s",
+        rayon::current_num_threads(),
+        total as f64 / elapsed,
+        steps as f64 / elapsed
+    );
+    let path = args.json.clone().unwrap_or_else(|| {
+        let vis = if cfg.visible_robot { "-visible" } else { "" };
+        PathBuf::from(format!(
+            "out/{}-{}{vis}.json",
+            eval.policy,
+            cfg.scenario.name()
+        ))
+    });
+    if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    let json = serde_json::to_string_pretty(&eval)?;
+    std::fs::write(&path, json).with_context(|| format!("writing {}", path.display()))?;
+    println!("wrote {}", path.display());
+    Ok(())
+}
