@@ -1,0 +1,1 @@
+//! ROSMASTER X3 expansion board.
