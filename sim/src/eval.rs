@@ -37,7 +37,7 @@ pub fn run_episode(
         if let Some(done) = recorder.record(seed, out.event, out.event_time_s, moved) {
             if let Some(t) = trace {
                 // The last frame recorded is the terminal state; the move after it is not drawn.
-                t.outcome = format!("{:?} at {:.2} s", done.outcome, done.time_s);
+                t.outcome = format!("{:?}", done.outcome);
             }
             return done;
         }
