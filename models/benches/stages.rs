@@ -1,1 +1,154 @@
-fn main() {}
+//! Per-stage and whole-chain timings with 20 people and a 360-point scan (issue 3 goals, one core:
+//! DtACI < 5 us per tick, the chain < 100 us per tick).
+
+use std::hint::black_box;
+
+use criterion::{Criterion, criterion_group, criterion_main};
+use nalgebra::Vector2;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use sonic_models::Scan;
+use sonic_models::detect::{DetectionSet, Detector, DetectorConfig, GeometricDetector};
+use sonic_models::dtaci::{DtAci, DtAciConfig, RadiusSet};
+use sonic_models::frames::Pose2;
+use sonic_models::observation::{Observation, ObservationBuilder, ObservationConfig, ObservationInput, RobotState};
+use sonic_models::pipeline::{Perception, PerceptionConfig, PerceptionInput, PerceptionOutput};
+use sonic_models::predict::{ConstantVelocity, PredictionSet, Predictor, PredictorConfig};
+use sonic_models::synthetic::{Noise, Scene, Walkers, cast};
+use sonic_models::track::{TrackSet, Tracker, TrackerConfig};
+
+const PEOPLE: usize = 20;
+const TICKS: usize = 400;
+const DT_S: f64 = 0.25;
+
+/// 100 s of 20 walkers seen by a 360-beam laser with A1-like noise.
+fn scans() -> Vec<Scan> {
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let mut walkers = Walkers::new(PEOPLE, 5.0, &mut rng);
+    let mut circles = heapless::Vec::new();
+    (0..TICKS)
+        .map(|k| {
+            walkers.advance(DT_S);
+            walkers.circles(&mut circles);
+            let mut scan = Scan::default();
+            let noise = Noise { sigma_m: 0.03, dropout_prob: 0.01 };
+            cast(&Scene { circles: &circles, walls: &[] }, 360, 12.0, noise, &mut rng, k as f64 * DT_S, &mut scan);
+            scan
+        })
+        .collect()
+}
+
+/// The outputs of every stage for every tick, so that each stage can be timed on its own input.
+struct Recorded {
+    detections: Vec<DetectionSet>,
+    tracks: Vec<TrackSet>,
+    predictions: Vec<PredictionSet>,
+    radii: Vec<RadiusSet>,
+}
+
+fn record(scans: &[Scan]) -> Recorded {
+    let mut chain = Perception::new(&PerceptionConfig::default()).unwrap();
+    let mut out = PerceptionOutput::default();
+    let mut rec = Recorded { detections: vec![], tracks: vec![], predictions: vec![], radii: vec![] };
+    for scan in scans {
+        let input = PerceptionInput { scan, laser_pose: Pose2::default(), robot: RobotState::default() };
+        chain.step(&input, &mut out);
+        rec.detections.push(out.detections.clone());
+        rec.tracks.push(out.tracks.clone());
+        rec.predictions.push(out.predictions.clone());
+        rec.radii.push(out.radii.clone());
+    }
+    rec
+}
+
+fn stages(c: &mut Criterion) {
+    let scans = scans();
+    let rec = record(&scans);
+    let mut k = 0;
+    let mut next = move || {
+        k = (k + 1) % TICKS;
+        k
+    };
+
+    let mut detector = GeometricDetector::new(&DetectorConfig::default()).unwrap();
+    let mut dets = DetectionSet::default();
+    c.bench_function("detect_360_points_20_people", |b| {
+        b.iter(|| detector.step(black_box(&scans[next()]), &mut dets))
+    });
+
+    // The tracker and DtACI carry state: replay the recording in order, restarting at the end.
+    let mut tracks = TrackSet::default();
+    let mut tracker = Tracker::new(&TrackerConfig::default()).unwrap();
+    let mut t = 0;
+    c.bench_function("track_20_people", |b| {
+        b.iter(|| {
+            if t == TICKS {
+                t = 0;
+                tracker.reset();
+            }
+            tracker.step(black_box(&rec.detections[t]), &mut tracks);
+            t += 1;
+        })
+    });
+
+    let mut predictor = ConstantVelocity::new(&PredictorConfig::default()).unwrap();
+    let mut preds = PredictionSet::default();
+    c.bench_function("predict_cv_20_people", |b| b.iter(|| predictor.step(black_box(&rec.tracks[next()]), &mut preds)));
+
+    // DtACI: 20 people, all measured every tick, all 5 horizons scored (steady state).
+    let mut dtaci = DtAci::new(&DtAciConfig::default()).unwrap();
+    let mut radii = RadiusSet::default();
+    let mut set = PredictionSet::default();
+    let mut walkers = Walkers::new(PEOPLE, 5.0, &mut ChaCha8Rng::seed_from_u64(1));
+    let mut fill = |walkers: &Walkers, set: &mut PredictionSet| {
+        set.people.clear();
+        for (i, &(p, v, r)) in walkers.people.iter().enumerate() {
+            let future = core::array::from_fn(|k| p + v * (DT_S * (k + 1) as f64));
+            let pp = sonic_models::predict::PersonPrediction { id: i as u64, pos: p, radius_m: r, observed: true, reported: true, future };
+            let _ = set.people.push(pp);
+        }
+    };
+    for _ in 0..10 {
+        walkers.advance(DT_S);
+        fill(&walkers, &mut set);
+        dtaci.step(&set, &mut radii);
+    }
+    let frames: Vec<PredictionSet> = (0..TICKS)
+        .map(|_| {
+            walkers.advance(DT_S);
+            let mut s = PredictionSet::default();
+            fill(&walkers, &mut s);
+            s
+        })
+        .collect();
+    c.bench_function("dtaci_20_people_5_horizons", |b| b.iter(|| dtaci.step(black_box(&frames[next()]), &mut radii)));
+
+    let mut builder = ObservationBuilder::new(&ObservationConfig::default()).unwrap();
+    let mut obs = Observation::default();
+    let robot = RobotState { pos: Vector2::new(0.1, 0.2), vel: Vector2::new(0.5, 0.0), goal: Vector2::new(4.0, 4.0) };
+    c.bench_function("observation_20_people", |b| {
+        b.iter(|| {
+            let i = next();
+            let input = ObservationInput { robot, predictions: &rec.predictions[i], radii: &rec.radii[i] };
+            builder.step(black_box(&input), &mut obs)
+        })
+    });
+
+    let mut chain = Perception::new(&PerceptionConfig::default()).unwrap();
+    let mut out = PerceptionOutput::default();
+    let mut t = 0;
+    c.bench_function("chain_detect_track_predict_dtaci_observation", |b| {
+        b.iter(|| {
+            if t == TICKS {
+                t = 0;
+                chain.reset(0);
+            }
+            let input = PerceptionInput { scan: &scans[t], laser_pose: Pose2::default(), robot };
+            chain.step(black_box(&input), &mut out);
+            t += 1;
+        })
+    });
+}
+
+criterion_group!(benches, stages);
+criterion_main!(benches);

@@ -140,7 +140,9 @@ impl Learner {
         let l_min = loss.iter().copied().fold(f64::INFINITY, f64::min);
         let mut w_bar = [0.0; EXPERTS];
         for k in 0..EXPERTS {
-            w_bar[k] = self.w[k] * (-cfg.eta * (loss[k] - l_min)).exp();
+            let excess = loss[k] - l_min;
+            // exp(0) = 1 for the best expert: skip the call (this loop is the hot spot).
+            w_bar[k] = if excess > 0.0 { self.w[k] * (-cfg.eta * excess).exp() } else { self.w[k] };
         }
         let sum_bar: f64 = w_bar.iter().sum();
         // w'_k = (1 - sigma) w_bar_k / sum(w_bar) + sigma / M; p = w' / sum(w').
@@ -237,8 +239,11 @@ impl DtAci {
             s.seen = false;
         }
         out.people.clear();
-        for p in &predictions.people {
-            let idx = match self.states.iter().position(|s| s.id == p.id) {
+        for (n, p) in predictions.people.iter().enumerate() {
+            // The tracker lists tracks in birth order, so a person usually sits at the same index
+            // as in the last step: try that slot before searching.
+            let same_slot = self.states.get(n).filter(|s| s.id == p.id).map(|_| n);
+            let idx = match same_slot.or_else(|| self.states.iter().position(|s| s.id == p.id)) {
                 Some(i) => Some(i),
                 None => {
                     let rng = &mut self.rng;

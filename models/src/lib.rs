@@ -15,6 +15,7 @@ pub mod error;
 pub mod frames;
 pub mod hungarian;
 pub mod observation;
+pub mod pipeline;
 pub mod predict;
 pub mod scan;
 pub mod synthetic;

@@ -80,3 +80,50 @@ pub fn cast(
         });
     }
 }
+
+/// People walking straight lines at constant speed inside a square, bouncing off its sides: the
+/// synthetic crowd of the benchmarks and the allocation test.
+#[derive(Clone, Debug)]
+pub struct Walkers {
+    /// Centre, velocity and radius of each walker (laser at the origin).
+    pub people: heapless::Vec<(Vector2<f64>, Vector2<f64>, f64), 64>,
+    half_m: f64,
+}
+
+impl Walkers {
+    /// `n` (at most 64) walkers in the square [-half_m, half_m]^2, placed on a ring around the
+    /// origin so that they start apart, with speeds up to 1.5 m/s.
+    pub fn new(n: usize, half_m: f64, rng: &mut impl Rng) -> Self {
+        let mut people = heapless::Vec::new();
+        for i in 0..n.min(64) {
+            let a = i as f64 * TAU / n as f64;
+            let ring = 1.5 + (i % 3) as f64 * 1.2;
+            let pos = Vector2::new(a.cos(), a.sin()) * ring.min(half_m);
+            let h = rng.random::<f64>() * TAU;
+            let vel = Vector2::new(h.cos(), h.sin()) * (0.5 + rng.random::<f64>());
+            let _ = people.push((pos, vel, 0.3 + 0.2 * rng.random::<f64>()));
+        }
+        Self { people, half_m }
+    }
+
+    /// Moves everybody by `dt_s`, reflecting at the square's sides.
+    pub fn advance(&mut self, dt_s: f64) {
+        for (p, v, _) in self.people.iter_mut() {
+            *p += *v * dt_s;
+            for k in 0..2 {
+                if p[k].abs() > self.half_m {
+                    p[k] = p[k].signum() * self.half_m;
+                    v[k] = -v[k];
+                }
+            }
+        }
+    }
+
+    /// Writes the circles of the walkers into `out` (for [`Scene::circles`]).
+    pub fn circles(&self, out: &mut heapless::Vec<(Vector2<f64>, f64), 64>) {
+        out.clear();
+        for &(p, _, r) in &self.people {
+            let _ = out.push((p, r));
+        }
+    }
+}

@@ -1,0 +1,103 @@
+//! The perception chain of one tick, composed once so that the daemon, the simulator tests, the
+//! benchmarks and the trainer run the same thing: scan -> detect (laser) -> world frame -> track ->
+//! predict -> DtACI -> observation.
+
+use serde::{Deserialize, Serialize};
+
+use crate::Scan;
+use crate::detect::{DetectionSet, Detector, DetectorConfig, GeometricDetector};
+use crate::dtaci::{DtAci, DtAciConfig, RadiusSet};
+use crate::error::Error;
+use crate::frames::Pose2;
+use crate::observation::{Observation, ObservationBuilder, ObservationConfig, ObservationInput, RobotState};
+use crate::predict::{ConstantVelocity, PredictionSet, Predictor, PredictorConfig};
+use crate::track::{TrackSet, Tracker, TrackerConfig};
+
+/// Settings of every perception stage (one section each).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PerceptionConfig {
+    /// Person detector.
+    pub detector: DetectorConfig,
+    /// SORT tracker.
+    pub tracker: TrackerConfig,
+    /// Trajectory predictor.
+    pub predictor: PredictorConfig,
+    /// Conformal radii.
+    pub dtaci: DtAciConfig,
+    /// Policy observation.
+    pub observation: ObservationConfig,
+}
+
+/// One tick's input.
+#[derive(Clone, Copy, Debug)]
+pub struct PerceptionInput<'a> {
+    /// The latest scan (its stamp is the tick's time).
+    pub scan: &'a Scan,
+    /// Pose of the laser in the world frame at the scan's time.
+    pub laser_pose: Pose2,
+    /// The robot's state for the observation.
+    pub robot: RobotState,
+}
+
+/// Every intermediate result of one tick (kept for logging, metrics and the cost).
+#[derive(Clone, Debug, Default)]
+pub struct PerceptionOutput {
+    /// Detections in the laser frame.
+    pub detections_laser: DetectionSet,
+    /// The same detections in the world frame.
+    pub detections: DetectionSet,
+    /// Live tracks.
+    pub tracks: TrackSet,
+    /// Predictions per track.
+    pub predictions: PredictionSet,
+    /// DtACI radii per track.
+    pub radii: RadiusSet,
+    /// The policy observation.
+    pub observation: Observation,
+}
+
+/// The chain of stages (see the module documentation).
+#[derive(Clone, Debug)]
+pub struct Perception {
+    detector: GeometricDetector,
+    tracker: Tracker,
+    predictor: ConstantVelocity,
+    dtaci: DtAci,
+    observation: ObservationBuilder,
+}
+
+impl Perception {
+    /// Builds every stage; the first invalid field of any section is reported.
+    pub fn new(config: &PerceptionConfig) -> Result<Self, Error> {
+        Ok(Self {
+            detector: GeometricDetector::new(&config.detector)?,
+            tracker: Tracker::new(&config.tracker)?,
+            predictor: ConstantVelocity::new(&config.predictor)?,
+            dtaci: DtAci::new(&config.dtaci)?,
+            observation: ObservationBuilder::new(&config.observation)?,
+        })
+    }
+
+    /// New episode: forgets tracks and DtACI state, reseeds the expert draws.
+    pub fn reset(&mut self, seed: u64) {
+        self.tracker.reset();
+        self.dtaci.reset(seed);
+    }
+
+    /// The DtACI stage (to inspect learners).
+    pub fn dtaci(&self) -> &DtAci {
+        &self.dtaci
+    }
+
+    /// Runs one tick.
+    pub fn step(&mut self, input: &PerceptionInput<'_>, out: &mut PerceptionOutput) {
+        self.detector.step(input.scan, &mut out.detections_laser);
+        out.detections_laser.transform(&input.laser_pose, &mut out.detections);
+        self.tracker.step(&out.detections, &mut out.tracks);
+        self.predictor.step(&out.tracks, &mut out.predictions);
+        self.dtaci.step(&out.predictions, &mut out.radii);
+        let obs_in = ObservationInput { robot: input.robot, predictions: &out.predictions, radii: &out.radii };
+        self.observation.step(&obs_in, &mut out.observation);
+    }
+}
