@@ -1,0 +1,4 @@
+//! sonicd: composes the pipeline stages in time. Nodes exchange `sonic-ipc` messages over iceoryx2;
+//! the recorder writes every topic to mcap for post-mortems and replay.
+
+pub mod record;

@@ -1,0 +1,179 @@
+//! Reading the raw ipc messages back, for replay and post-mortems.
+
+use std::fs::File;
+use std::io::{self, BufReader};
+use std::path::{Path, PathBuf};
+
+use mcap::McapError;
+use mcap::io::MessageReader;
+use mcap::sans_io::LinearReaderOptions;
+
+use super::Recorder;
+use super::codec::{DecodeError, Kind, LoggedMessage, RAW_ENCODING};
+
+/// A failure reading a log, naming the file and, where there is one, the channel.
+#[derive(Debug, thiserror::Error)]
+pub enum ReadError {
+    /// The file cannot be opened or read.
+    #[error("{}: {action}: {source}", path.display())]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// What was being done.
+        action: &'static str,
+        /// The cause.
+        source: io::Error,
+    },
+    /// The file is not a readable mcap (bad magic, a chunk whose CRC does not match, ...).
+    #[error("{}: {source}", path.display())]
+    Mcap {
+        /// The file.
+        path: PathBuf,
+        /// The cause.
+        source: McapError,
+    },
+    /// A raw channel whose schema is another layout than this build's.
+    #[error(
+        "{}: channel `{topic}` has schema `{found}`, this build reads `{expected}` \
+         (recorded by another ipc layout version)",
+        path.display()
+    )]
+    Layout {
+        /// The file.
+        path: PathBuf,
+        /// The channel.
+        topic: String,
+        /// Its schema name.
+        found: String,
+        /// The schema name this build expects.
+        expected: &'static str,
+    },
+    /// A raw message that does not decode.
+    #[error("{}: channel `{topic}`, message {sequence} at log time {log_time_ns} ns: {source}", path.display())]
+    Decode {
+        /// The file.
+        path: PathBuf,
+        /// The channel.
+        topic: &'static str,
+        /// The mcap sequence number.
+        sequence: u32,
+        /// The mcap log time.
+        log_time_ns: u64,
+        /// The cause.
+        source: DecodeError,
+    },
+}
+
+/// The raw ipc messages of one log file, in log order (the order they were recorded in).
+///
+/// A file cut off by SIGKILL (no footer, the last chunk incomplete) yields every message of its
+/// complete chunks and then ends; [`LogReader::truncated`] then says so. Damage other than a
+/// missing tail (a chunk whose CRC does not match, garbage) is an error. The `foxglove/*`
+/// channels are skipped.
+pub struct LogReader {
+    path: PathBuf,
+    inner: MessageReader<BufReader<File>>,
+    truncated: bool,
+    done: bool,
+    skipped: u64,
+}
+
+/// Opens a log file for reading; see [`LogReader`].
+pub fn read_log(path: impl AsRef<Path>) -> Result<LogReader, ReadError> {
+    let path = path.as_ref().to_path_buf();
+    let file = File::open(&path).map_err(|source| ReadError::Io {
+        path: path.clone(),
+        action: "opening",
+        source,
+    })?;
+    // Checking a chunk's CRC before yielding any of it means a torn chunk yields nothing rather
+    // than a few messages and then an error.
+    let options = LinearReaderOptions::default().with_prevalidate_chunk_crcs(true);
+    Ok(LogReader {
+        path,
+        inner: MessageReader::new_with_options(BufReader::with_capacity(256 * 1024, file), options),
+        truncated: false,
+        done: false,
+        skipped: 0,
+    })
+}
+
+impl LogReader {
+    /// The file being read.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// Whether the file ended before its footer (a recorder that was killed, or a file still
+    /// being written). Meaningful once the iterator has ended.
+    pub fn truncated(&self) -> bool {
+        self.truncated
+    }
+
+    /// Messages on raw channels of ipc types this build does not know, skipped.
+    pub fn skipped(&self) -> u64 {
+        self.skipped
+    }
+}
+
+impl Iterator for LogReader {
+    type Item = Result<LoggedMessage, ReadError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        while !self.done {
+            let msg = match self.inner.next()? {
+                Ok(msg) => msg,
+                Err(McapError::UnexpectedEof) => {
+                    self.done = true;
+                    self.truncated = true;
+                    tracing::warn!(path = %self.path.display(), "log ends without its footer (recorder killed?)");
+                    return None;
+                }
+                Err(source) => {
+                    self.done = true;
+                    return Some(Err(ReadError::Mcap {
+                        path: self.path.clone(),
+                        source,
+                    }));
+                }
+            };
+            if msg.channel.message_encoding != RAW_ENCODING {
+                continue;
+            }
+            let Some(kind) = Kind::from_topic(&msg.channel.topic) else {
+                self.skipped += 1;
+                continue;
+            };
+            let schema = msg.channel.schema.as_ref().map(|s| s.name.as_str());
+            if schema != Some(kind.type_name()) {
+                self.done = true;
+                return Some(Err(ReadError::Layout {
+                    path: self.path.clone(),
+                    topic: msg.channel.topic.clone(),
+                    found: schema.unwrap_or("").to_owned(),
+                    expected: kind.type_name(),
+                }));
+            }
+            return Some(LoggedMessage::decode(kind, &msg.data).map_err(|source| {
+                ReadError::Decode {
+                    path: self.path.clone(),
+                    topic: kind.topic(),
+                    sequence: msg.sequence,
+                    log_time_ns: msg.log_time,
+                    source,
+                }
+            }));
+        }
+        None
+    }
+}
+
+/// The files of a recording in `dir` named `base_name`, in recording order (`base_name.mcap`,
+/// then `base_name-0001.mcap`, ...), stopping at the first number missing.
+pub fn log_files(dir: impl AsRef<Path>, base_name: &str) -> Vec<PathBuf> {
+    let dir = dir.as_ref();
+    (0..)
+        .map(|i| Recorder::file_path(dir, base_name, i))
+        .take_while(|p| p.is_file())
+        .collect()
+}
