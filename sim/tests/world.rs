@@ -198,7 +198,7 @@ fn check_lives(world: &mut World, steps: usize, stats: &mut LifeStats) {
     for _ in 0..steps {
         let before: Vec<Human> = world.humans().to_vec();
         world.step(Vector2::zeros());
-        let at_change = world.steps() % every == 0;
+        let at_change = world.steps().checked_rem(every) == Some(0);
         if at_change {
             stats.goal_change_chances += before.len();
         }
@@ -869,6 +869,9 @@ fn check_episode(
     }
 }
 
+/// A robot policy of the tests: the world-frame velocity it asks for.
+type Policy = Box<dyn FnMut(&World) -> Vector2<f64>>;
+
 /// A goal-seeking robot with a seeded random wobble, so that it meets the crowd in every way.
 fn wobbly(seed: u64) -> impl FnMut(&World) -> Vector2<f64> {
     let mut state = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
@@ -901,7 +904,7 @@ fn events_rewards_and_deferred_potential_follow_the_reference() {
         let mut world = new_world(&cfg, 0);
         for seed in 0..40 {
             world.reset(1042 + 2 * seed);
-            let mut policy: Box<dyn FnMut(&World) -> Vector2<f64>> = match seed % 4 {
+            let mut policy: Policy = match seed % 4 {
                 0 => Box::new(|_: &World| Vector2::zeros()),
                 1 => Box::new(to_goal),
                 _ => Box::new(wobbly(seed)),
@@ -1047,9 +1050,12 @@ fn a_non_finite_action_stops_the_robot_and_a_fast_one_is_clipped() {
 // Config validation
 // ---------------------------------------------------------------------------------------------
 
+/// A change to a valid config.
+type Edit = Box<dyn Fn(&mut WorldConfig)>;
+
 #[test]
 fn bad_configs_are_rejected_with_the_field_and_the_allowed_range() {
-    let cases: Vec<(&str, Box<dyn Fn(&mut WorldConfig)>, &str)> = vec![
+    let cases: Vec<(&str, Edit, &str)> = vec![
         (
             "robot.radius_m",
             Box::new(|c| c.robot.radius_m = -0.3),
