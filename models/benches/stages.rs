@@ -11,7 +11,9 @@ use sonic_models::Scan;
 use sonic_models::detect::{DetectionSet, Detector, DetectorConfig, GeometricDetector};
 use sonic_models::dtaci::{DtAci, DtAciConfig, RadiusSet};
 use sonic_models::frames::Pose2;
-use sonic_models::observation::{Observation, ObservationBuilder, ObservationConfig, ObservationInput, RobotState};
+use sonic_models::observation::{
+    Observation, ObservationBuilder, ObservationConfig, ObservationInput, RobotState,
+};
 use sonic_models::pipeline::{Perception, PerceptionConfig, PerceptionInput, PerceptionOutput};
 use sonic_models::predict::{ConstantVelocity, PredictionSet, Predictor, PredictorConfig};
 use sonic_models::synthetic::{Noise, Scene, Walkers, cast};
@@ -31,8 +33,22 @@ fn scans() -> Vec<Scan> {
             walkers.advance(DT_S);
             walkers.circles(&mut circles);
             let mut scan = Scan::default();
-            let noise = Noise { sigma_m: 0.03, dropout_prob: 0.01 };
-            cast(&Scene { circles: &circles, walls: &[] }, 360, 12.0, noise, &mut rng, k as f64 * DT_S, &mut scan);
+            let noise = Noise {
+                sigma_m: 0.03,
+                dropout_prob: 0.01,
+            };
+            cast(
+                &Scene {
+                    circles: &circles,
+                    walls: &[],
+                },
+                360,
+                12.0,
+                noise,
+                &mut rng,
+                k as f64 * DT_S,
+                &mut scan,
+            );
             scan
         })
         .collect()
@@ -49,9 +65,18 @@ struct Recorded {
 fn record(scans: &[Scan]) -> Recorded {
     let mut chain = Perception::new(&PerceptionConfig::default()).unwrap();
     let mut out = PerceptionOutput::default();
-    let mut rec = Recorded { detections: vec![], tracks: vec![], predictions: vec![], radii: vec![] };
+    let mut rec = Recorded {
+        detections: vec![],
+        tracks: vec![],
+        predictions: vec![],
+        radii: vec![],
+    };
     for scan in scans {
-        let input = PerceptionInput { scan, laser_pose: Pose2::default(), robot: RobotState::default() };
+        let input = PerceptionInput {
+            scan,
+            laser_pose: Pose2::default(),
+            robot: RobotState::default(),
+        };
         chain.step(&input, &mut out);
         rec.detections.push(out.detections.clone());
         rec.tracks.push(out.tracks.clone());
@@ -93,7 +118,9 @@ fn stages(c: &mut Criterion) {
 
     let mut predictor = ConstantVelocity::new(&PredictorConfig::default()).unwrap();
     let mut preds = PredictionSet::default();
-    c.bench_function("predict_cv_20_people", |b| b.iter(|| predictor.step(black_box(&rec.tracks[next()]), &mut preds)));
+    c.bench_function("predict_cv_20_people", |b| {
+        b.iter(|| predictor.step(black_box(&rec.tracks[next()]), &mut preds))
+    });
 
     // DtACI: 20 people, all measured every tick, all 5 horizons scored (steady state).
     let mut dtaci = DtAci::new(&DtAciConfig::default()).unwrap();
@@ -104,7 +131,14 @@ fn stages(c: &mut Criterion) {
         set.people.clear();
         for (i, &(p, v, r)) in walkers.people.iter().enumerate() {
             let future = core::array::from_fn(|k| p + v * (DT_S * (k + 1) as f64));
-            let pp = sonic_models::predict::PersonPrediction { id: i as u64, pos: p, radius_m: r, observed: true, reported: true, future };
+            let pp = sonic_models::predict::PersonPrediction {
+                id: i as u64,
+                pos: p,
+                radius_m: r,
+                observed: true,
+                reported: true,
+                future,
+            };
             let _ = set.people.push(pp);
         }
     };
@@ -121,15 +155,25 @@ fn stages(c: &mut Criterion) {
             s
         })
         .collect();
-    c.bench_function("dtaci_20_people_5_horizons", |b| b.iter(|| dtaci.step(black_box(&frames[next()]), &mut radii)));
+    c.bench_function("dtaci_20_people_5_horizons", |b| {
+        b.iter(|| dtaci.step(black_box(&frames[next()]), &mut radii))
+    });
 
     let mut builder = ObservationBuilder::new(&ObservationConfig::default()).unwrap();
     let mut obs = Observation::default();
-    let robot = RobotState { pos: Vector2::new(0.1, 0.2), vel: Vector2::new(0.5, 0.0), goal: Vector2::new(4.0, 4.0) };
+    let robot = RobotState {
+        pos: Vector2::new(0.1, 0.2),
+        vel: Vector2::new(0.5, 0.0),
+        goal: Vector2::new(4.0, 4.0),
+    };
     c.bench_function("observation_20_people", |b| {
         b.iter(|| {
             let i = next();
-            let input = ObservationInput { robot, predictions: &rec.predictions[i], radii: &rec.radii[i] };
+            let input = ObservationInput {
+                robot,
+                predictions: &rec.predictions[i],
+                radii: &rec.radii[i],
+            };
             builder.step(black_box(&input), &mut obs)
         })
     });
@@ -143,7 +187,11 @@ fn stages(c: &mut Criterion) {
                 t = 0;
                 chain.reset(0);
             }
-            let input = PerceptionInput { scan: &scans[t], laser_pose: Pose2::default(), robot };
+            let input = PerceptionInput {
+                scan: &scans[t],
+                laser_pose: Pose2::default(),
+                robot,
+            };
             chain.step(black_box(&input), &mut out);
             t += 1;
         })

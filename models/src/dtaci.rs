@@ -142,7 +142,11 @@ impl Learner {
         for k in 0..EXPERTS {
             let excess = loss[k] - l_min;
             // exp(0) = 1 for the best expert: skip the call (this loop is the hot spot).
-            w_bar[k] = if excess > 0.0 { self.w[k] * (-cfg.eta * excess).exp() } else { self.w[k] };
+            w_bar[k] = if excess > 0.0 {
+                self.w[k] * (-cfg.eta * excess).exp()
+            } else {
+                self.w[k]
+            };
         }
         let sum_bar: f64 = w_bar.iter().sum();
         // w'_k = (1 - sigma) w_bar_k / sum(w_bar) + sigma / M; p = w' / sum(w').

@@ -10,8 +10,9 @@
 //! | 349 | 1 | detected_human_num |
 //!
 //! Rows beyond the reported humans hold 15 in the 12 position slots and 0 in the 5 score slots
-//! (B.1, B.3). Sorting is by the norm of the current relative position (B.2). With more than 20
-//! reported humans the 20 nearest are kept.
+//! (B.1, B.3). Sorting is by the norm of the current relative position (B.2). Only reported people
+//! within the sensor range (surface distance <= 5 m, A.7) become rows; with more than 20 the 20
+//! nearest are kept.
 //!
 //! `detected_human_num` with nobody reported: 1, as in the reference simulator (B.1), so the first
 //! (all-15) row counts as valid. This is the input the policy was trained on for an empty
@@ -111,6 +112,10 @@ pub struct ObservationConfig {
     pub robot_radius_m: f64,
     /// Robot preferred speed v_pref (A.1: 1 m/s).
     pub robot_v_pref_mps: f64,
+    /// People whose surface distance to the robot (centre distance minus both radii) exceeds this
+    /// are left out, as the simulator's sensor range leaves them out (A.1, A.7: 5 m). The laser
+    /// sees farther (12 m); the policy was trained on this range only.
+    pub sensor_range_m: f64,
 }
 
 impl Default for ObservationConfig {
@@ -118,6 +123,7 @@ impl Default for ObservationConfig {
         Self {
             robot_radius_m: 0.3,
             robot_v_pref_mps: 1.0,
+            sensor_range_m: 5.0,
         }
     }
 }
@@ -138,6 +144,13 @@ impl ObservationConfig {
             0.0,
             10.0,
             "[0, 10] m/s",
+        )?;
+        check_range(
+            "observation.sensor_range_m",
+            self.sensor_range_m,
+            0.0,
+            100.0,
+            "[0, 100] m",
         )
     }
 }
@@ -188,7 +201,9 @@ impl ObservationBuilder {
         self.order.clear();
         for (i, p) in input.predictions.people.iter().enumerate() {
             let d = (p.pos - r.pos).norm();
-            if p.reported && d.is_finite() {
+            let in_range =
+                d - self.config.robot_radius_m - p.radius_m <= self.config.sensor_range_m;
+            if p.reported && d.is_finite() && in_range {
                 let _ = self.order.push((d, i));
             }
         }
@@ -267,6 +282,8 @@ mod tests {
         preds.people.push(pp(1, 4.0, 1.0, true)).unwrap();
         preds.people.push(pp(2, 1.5, 1.0, true)).unwrap();
         preds.people.push(pp(3, 1.1, 1.0, false)).unwrap();
+        // Beyond the sensor range: surface distance 6 - 0.3 - 0.3 = 5.4 > 5.
+        preds.people.push(pp(4, 7.0, 1.0, true)).unwrap();
         let mut radii = RadiusSet::default();
         for id in 1..=3 {
             radii
@@ -330,7 +347,7 @@ mod tests {
         for i in 0..30 {
             preds
                 .people
-                .push(pp(i, 30.0 - i as f64, 0.0, true))
+                .push(pp(i, 0.2 * (30 - i) as f64, 0.0, true))
                 .unwrap();
         }
         let mut obs = Observation::default();
@@ -341,7 +358,7 @@ mod tests {
         };
         b.step(&input, &mut obs);
         assert_eq!(obs.detected_human_num, 20.0);
-        assert_eq!(obs.humans[0][0], 1.0);
-        assert_eq!(obs.humans[19][0], 20.0);
+        assert!((obs.humans[0][0] - 0.2).abs() < 1e-6);
+        assert!((obs.humans[19][0] - 4.0).abs() < 1e-6);
     }
 }

@@ -9,7 +9,9 @@ use crate::detect::{DetectionSet, Detector, DetectorConfig, GeometricDetector};
 use crate::dtaci::{DtAci, DtAciConfig, RadiusSet};
 use crate::error::Error;
 use crate::frames::Pose2;
-use crate::observation::{Observation, ObservationBuilder, ObservationConfig, ObservationInput, RobotState};
+use crate::observation::{
+    Observation, ObservationBuilder, ObservationConfig, ObservationInput, RobotState,
+};
 use crate::predict::{ConstantVelocity, PredictionSet, Predictor, PredictorConfig};
 use crate::track::{TrackSet, Tracker, TrackerConfig};
 
@@ -93,11 +95,16 @@ impl Perception {
     /// Runs one tick.
     pub fn step(&mut self, input: &PerceptionInput<'_>, out: &mut PerceptionOutput) {
         self.detector.step(input.scan, &mut out.detections_laser);
-        out.detections_laser.transform(&input.laser_pose, &mut out.detections);
+        out.detections_laser
+            .transform(&input.laser_pose, &mut out.detections);
         self.tracker.step(&out.detections, &mut out.tracks);
         self.predictor.step(&out.tracks, &mut out.predictions);
         self.dtaci.step(&out.predictions, &mut out.radii);
-        let obs_in = ObservationInput { robot: input.robot, predictions: &out.predictions, radii: &out.radii };
+        let obs_in = ObservationInput {
+            robot: input.robot,
+            predictions: &out.predictions,
+            radii: &out.radii,
+        };
         self.observation.step(&obs_in, &mut out.observation);
     }
 }

@@ -12,9 +12,14 @@
 //! * the valid-detection ratio counts each frame once (detections / frames since birth), so the
 //!   paper's "> 0.9" filter works; in the reference both the predict and the update call count,
 //!   the ratio is at most 0.5 and the filter is dead code;
-//! * a track is reported only once confirmed (its best hit streak reached `min_hits`) **and** while
-//!   its ratio is above the threshold, which is what "keeps tracks whose valid-detection ratio
-//!   > 0.9" asks for (the reference ORs the two, so its min_hits alone decides);
+//! * the output test is the reference's: a track is reported while it has coasted fewer than
+//!   `max_age` frames and it is either confirmed (its best hit streak reached `min_hits`) or
+//!   reliably detected (ratio > 0.9). With the ratio fixed, a track detected in every frame is
+//!   reported from its first frame, and one that keeps missing (clutter, a flickering reflection)
+//!   stays hidden until it has a streak of `min_hits`. The reference's start-up clause "or fewer
+//!   than min_hits frames since the node started" is left out: it reports every track of the first
+//!   frames whatever its history. (Measured alternative: requiring both confirmation and the ratio
+//!   hides most real people after their first occlusion; notes/models.md gives the MOTA of each.)
 //! * identities are never recycled (a 64-bit counter), so downstream state (DtACI) can never be
 //!   inherited by another person (H.4).
 //!
@@ -48,7 +53,8 @@ pub struct TrackerConfig {
     pub max_age: u32,
     /// A track is confirmed once it has been detected in this many consecutive frames.
     pub min_hits: u32,
-    /// A track is reported only while detections / frames since birth is above this.
+    /// A track without `min_hits` detections in a row is reported only while detections / frames
+    /// since birth is above this (the paper's 0.9).
     pub min_detection_ratio: f64,
     /// Largest distance between a predicted track and a detection that may be associated.
     pub gate_m: f64,
@@ -356,9 +362,10 @@ impl Tracker {
         for t in &self.filters {
             // Detections / frames since birth, each frame counted once (H.3 fixed).
             let ratio = f64::from(t.hits) / f64::from(t.frames.max(1));
+            // H.3's output test with the ratio fixed: coasting less than max_age, and either
+            // confirmed (best streak >= min_hits) or reliably detected (ratio above threshold).
             let reported = t.time_since_update < cfg.max_age
-                && t.max_hit_streak >= cfg.min_hits
-                && ratio > cfg.min_detection_ratio;
+                && (t.max_hit_streak >= cfg.min_hits || ratio > cfg.min_detection_ratio);
             let _ = out.tracks.push(Track {
                 id: t.id,
                 pos: Vector2::new(t.x.x, t.x.y),
@@ -417,12 +424,17 @@ mod tests {
     }
 
     #[test]
-    fn confirmation_needs_min_hits() {
+    fn a_track_with_misses_needs_min_hits_in_a_row() {
         let mut tracker = Tracker::new(&TrackerConfig::default()).unwrap();
         let mut out = TrackSet::default();
-        for k in 0..4 {
-            tracker.step(&dets(k as f64 * 0.25, &[(1.0, 1.0)]), &mut out);
-            assert_eq!(out.tracks[0].reported, k == 3, "frame {k}");
+        // Detected at frame 0 (ratio 1: reported), missed at frame 1 (ratio 0.5: hidden), then
+        // detected again: hidden until the streak reaches min_hits = 4 at frame 5.
+        let seen = [true, false, true, true, true, true];
+        let expect = [true, false, false, false, false, true];
+        for (k, (&s, &e)) in seen.iter().zip(&expect).enumerate() {
+            let pts: &[(f64, f64)] = if s { &[(1.0, 1.0)] } else { &[] };
+            tracker.step(&dets(k as f64 * 0.25, pts), &mut out);
+            assert_eq!(out.tracks[0].reported, e, "frame {k}");
         }
     }
 

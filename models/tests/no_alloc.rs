@@ -50,16 +50,59 @@ fn chain_allocates_nothing_per_tick() {
     let walls = [(Vector2::new(6.0, -6.0), Vector2::new(6.0, 6.0))];
     let mut cost_out = CostOutput::default();
     let mut act_out = ActuatorOutput::default();
-    let mut tick = |k: usize, chain: &mut Perception, out: &mut PerceptionOutput, scan: &mut Scan| {
-        walkers.advance(0.25);
-        walkers.circles(&mut circles);
-        cast(&Scene { circles: &circles, walls: &walls }, 360, 12.0, Noise { sigma_m: 0.03, dropout_prob: 0.01 }, &mut rng, k as f64 * 0.25, scan);
-        let robot = RobotState { pos: Vector2::zeros(), vel: Vector2::new(0.3, 0.0), goal: Vector2::new(5.0, 0.0) };
-        chain.step(&PerceptionInput { scan, laser_pose: Pose2::default(), robot }, out);
-        cost.step(&CostInput { robot_pos: robot.pos, predictions: &out.predictions, radii: &out.radii }, &mut cost_out);
-        let cmd = if k % 17 == 0 { Vector2::new(f64::NAN, 0.0) } else { Vector2::new(0.9, -0.4) };
-        actuator.step(&ActuatorInput { cmd_world: cmd, yaw_rad: 0.1 * k as f64 }, &mut act_out);
-    };
+    let mut tick =
+        |k: usize, chain: &mut Perception, out: &mut PerceptionOutput, scan: &mut Scan| {
+            walkers.advance(0.25);
+            walkers.circles(&mut circles);
+            cast(
+                &Scene {
+                    circles: &circles,
+                    walls: &walls,
+                },
+                360,
+                12.0,
+                Noise {
+                    sigma_m: 0.03,
+                    dropout_prob: 0.01,
+                },
+                &mut rng,
+                k as f64 * 0.25,
+                scan,
+            );
+            let robot = RobotState {
+                pos: Vector2::zeros(),
+                vel: Vector2::new(0.3, 0.0),
+                goal: Vector2::new(5.0, 0.0),
+            };
+            chain.step(
+                &PerceptionInput {
+                    scan,
+                    laser_pose: Pose2::default(),
+                    robot,
+                },
+                out,
+            );
+            cost.step(
+                &CostInput {
+                    robot_pos: robot.pos,
+                    predictions: &out.predictions,
+                    radii: &out.radii,
+                },
+                &mut cost_out,
+            );
+            let cmd = if k % 17 == 0 {
+                Vector2::new(f64::NAN, 0.0)
+            } else {
+                Vector2::new(0.9, -0.4)
+            };
+            actuator.step(
+                &ActuatorInput {
+                    cmd_world: cmd,
+                    yaw_rad: 0.1 * k as f64,
+                },
+                &mut act_out,
+            );
+        };
     for k in 0..20 {
         tick(k, &mut chain, &mut out, &mut scan);
     }
@@ -68,6 +111,10 @@ fn chain_allocates_nothing_per_tick() {
         tick(k, &mut chain, &mut out, &mut scan);
     }
     let after = ALLOCATIONS.load(Ordering::Relaxed);
-    assert!(out.tracks.tracks.len() >= 10, "the chain must be doing real work: {} tracks", out.tracks.tracks.len());
+    assert!(
+        out.tracks.tracks.len() >= 10,
+        "the chain must be doing real work: {} tracks",
+        out.tracks.tracks.len()
+    );
     assert_eq!(after - before, 0, "heap allocations during 400 ticks");
 }
