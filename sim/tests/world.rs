@@ -923,6 +923,40 @@ fn events_rewards_and_deferred_potential_follow_the_reference() {
     }
 }
 
+/// A robot parked on (15, 15), where the futures put the humans it cannot see, meets no danger:
+/// only visible humans' futures count (A.8 item 4).
+#[test]
+fn parked_on_the_invisible_spot_the_robot_meets_no_danger() {
+    let mut cfg = config(Scenario::InDistribution, true);
+    // Humans avoid the robot on its way out of the crowd.
+    cfg.visible_robot = true;
+    let mut parked_steps = 0;
+    for seed in 0..10 {
+        let mut world = new_world(&cfg, seed);
+        loop {
+            let parked = (world.robot().pos - INVISIBLE_POS).norm() < 0.05;
+            let invisible = world.humans().iter().filter(|h| !h.visible).count();
+            let out = world.step(INVISIBLE_POS - world.robot().pos);
+            if parked {
+                parked_steps += 1;
+                assert_eq!(
+                    invisible,
+                    world.humans().len(),
+                    "a human sees the robot out there"
+                );
+                assert!(
+                    !matches!(out.event, Event::Danger { .. }),
+                    "seed {seed}: danger from an invisible human's placeholder future"
+                );
+            }
+            if out.event.is_terminal() {
+                break;
+            }
+        }
+    }
+    assert!(parked_steps > 100, "only {parked_steps} parked steps");
+}
+
 #[test]
 fn the_first_future_slice_is_where_a_visible_human_goes_next() {
     let cfg = config(Scenario::InDistribution, true);
