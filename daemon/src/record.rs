@@ -233,8 +233,9 @@ struct OpenFile {
     channels: Channels,
     /// `sink.written` when the file was last flushed to the kernel.
     flushed_at: u64,
-    /// Log time of the last flush.
-    flushed_log_ns: u64,
+    /// Log time of the last flush (`None` until the first message, so that the first chunk is
+    /// not closed at once because the clock does not start at 0).
+    flushed_log_ns: Option<u64>,
 }
 
 /// Writes the ipc messages to rotating mcap files; see the module documentation.
@@ -390,7 +391,7 @@ impl Recorder {
             sink,
             channels: Channels { raw, fox },
             flushed_at: 0,
-            flushed_log_ns: 0,
+            flushed_log_ns: None,
         });
         Ok(())
     }
@@ -514,12 +515,13 @@ impl Recorder {
         let max = self.config.max_file_bytes;
         let file = self.file.as_mut().ok_or_else(|| closed(&self.files))?;
         let written = file.sink.lock().written;
+        let since = *file.flushed_log_ns.get_or_insert(stamp_ns);
         if written != file.flushed_at {
             Self::flush_file(file, sync)?;
-            file.flushed_log_ns = stamp_ns;
-        } else if stamp_ns.saturating_sub(file.flushed_log_ns) >= interval_ns {
+            file.flushed_log_ns = Some(stamp_ns);
+        } else if stamp_ns.saturating_sub(since) >= interval_ns {
             Self::close_chunk(file, sync)?;
-            file.flushed_log_ns = stamp_ns;
+            file.flushed_log_ns = Some(stamp_ns);
         }
         if file.sink.lock().written >= max {
             self.rotate()?;
@@ -603,6 +605,13 @@ impl Recorder {
         })
     }
 }
+
+// The recorder runs on its own thread and replay may read on another: both must be `Send`.
+const _: () = {
+    const fn assert_send<T: Send>() {}
+    assert_send::<Recorder>();
+    assert_send::<LogReader>();
+};
 
 /// The error for a recorder whose file an earlier error closed.
 fn closed(files: &[PathBuf]) -> RecordError {
