@@ -893,3 +893,28 @@ fn errors_name_the_file_and_the_field() {
     assert!(e.to_string().contains("damaged.mcap"), "{e}");
     assert_eq!(results.len(), ok + 1, "nothing after the error");
 }
+
+/// A disk that fills up: every call returns an error naming the file, none panics.
+#[cfg(target_os = "linux")]
+#[test]
+fn io_errors_are_returned_not_panicked() {
+    let dir = scratch("io_errors");
+    std::os::unix::fs::symlink("/dev/full", dir.join("run.mcap")).unwrap();
+    let mut rec = Recorder::create(&dir, "run", small_chunks()).unwrap();
+    let mut g = Gen::new(4, false);
+    let mut errors = 0;
+    for i in 0..200 {
+        if let Err(e) = rec.record_logged(&g.message(i)) {
+            assert!(e.to_string().contains("run.mcap"), "{e}");
+            errors += 1;
+        }
+    }
+    assert!(errors > 0, "writing to /dev/full must fail");
+    if let Err(e) = rec.log(LogLevel::Info, "supervisor", "still failing", 1) {
+        assert!(e.to_string().contains("run.mcap"), "{e}");
+    }
+    let Err(e) = rec.finish() else {
+        panic!("finishing on a full disk must fail");
+    };
+    assert!(e.to_string().contains("run.mcap"), "{e}");
+}
