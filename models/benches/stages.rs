@@ -127,7 +127,7 @@ fn stages(c: &mut Criterion) {
     let mut radii = RadiusSet::default();
     let mut set = PredictionSet::default();
     let mut walkers = Walkers::new(PEOPLE, 5.0, &mut ChaCha8Rng::seed_from_u64(1));
-    let mut fill = |walkers: &Walkers, set: &mut PredictionSet| {
+    let fill = |walkers: &Walkers, set: &mut PredictionSet| {
         set.people.clear();
         for (i, &(p, v, r)) in walkers.people.iter().enumerate() {
             let future = core::array::from_fn(|k| p + v * (DT_S * (k + 1) as f64));

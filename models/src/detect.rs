@@ -111,7 +111,8 @@ pub struct DetectorConfig {
     pub min_bulge_ratio: f64,
     /// Radius prior of the body circle fit (the middle of CrowdNav's U(0.3, 0.5)).
     pub body_radius_prior_m: f64,
-    /// Weight of the radius prior relative to one return's squared residual.
+    /// Weight of the radius prior relative to one return's squared residual (0.2: enough to keep a
+    /// short arc from collapsing, weak enough to let a 0.3 or 0.5 m body fit its own radius).
     pub body_radius_prior_weight: f64,
     /// Fitted body radii are clamped to `[body_radius_min_m, body_radius_max_m]`.
     pub body_radius_min_m: f64,
@@ -145,7 +146,7 @@ impl Default for DetectorConfig {
             cusp_depth_m: 0.05,
             min_bulge_ratio: 0.1,
             body_radius_prior_m: 0.4,
-            body_radius_prior_weight: 1.0,
+            body_radius_prior_weight: 0.2,
             body_radius_min_m: 0.2,
             body_radius_max_m: 0.6,
             leg_radius_m: 0.07,

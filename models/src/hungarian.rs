@@ -187,7 +187,7 @@ mod tests {
         fn matches_brute_force(rows in 1usize..6, cols in 1usize..6, seed in prop::collection::vec(0.0f64..10.0, 36)) {
             let c: Vec<Vec<f64>> = (0..rows).map(|i| (0..cols).map(|j| seed[i * 6 + j]).collect()).collect();
             let mut h = Hungarian::new();
-            for i in 0..rows { for j in 0..cols { h.set(i, j, c[i][j]); } }
+            for (i, row) in c.iter().enumerate() { for (j, &v) in row.iter().enumerate() { h.set(i, j, v); } }
             let mut a = [UNASSIGNED; MAX_ASSIGN];
             h.solve(rows, cols, &mut a);
             let mut total = 0.0;

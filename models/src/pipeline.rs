@@ -108,3 +108,30 @@ impl Perception {
         self.observation.step(&obs_in, &mut out.observation);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn config_rejects_unknown_fields_and_fills_defaults() {
+        let err = serde_json::from_str::<PerceptionConfig>(r#"{"tracker": {"max_agee": 3}}"#)
+            .unwrap_err();
+        assert!(err.to_string().contains("max_agee"), "{err}");
+        let cfg: PerceptionConfig = serde_json::from_str(r#"{"dtaci": {"alpha": 0.2}}"#).unwrap();
+        assert_eq!(cfg.dtaci.alpha, 0.2);
+        assert_eq!(cfg.dtaci.gammas, [0.05, 0.1, 0.2]);
+        assert_eq!(cfg.tracker.max_age, 8);
+        let back: PerceptionConfig =
+            serde_json::from_str(&serde_json::to_string(&cfg).unwrap()).unwrap();
+        assert_eq!(back, cfg);
+    }
+
+    #[test]
+    fn invalid_section_is_named() {
+        let mut cfg = PerceptionConfig::default();
+        cfg.dtaci.gammas[1] = -1.0;
+        let err = Perception::new(&cfg).unwrap_err();
+        assert!(err.to_string().contains("dtaci.gammas[1]"), "{err}");
+    }
+}

@@ -90,7 +90,7 @@ fn chain_allocates_nothing_per_tick() {
                 },
                 &mut cost_out,
             );
-            let cmd = if k % 17 == 0 {
+            let cmd = if k.is_multiple_of(17) {
                 Vector2::new(f64::NAN, 0.0)
             } else {
                 Vector2::new(0.9, -0.4)

@@ -300,9 +300,9 @@ pub fn match_points(
     gate_m: f64,
 ) -> Vec<(usize, usize, f64)> {
     let (na, nb) = (a.len().min(MAX_ASSIGN), b.len().min(MAX_ASSIGN));
-    for i in 0..na {
-        for j in 0..nb {
-            let d = (a[i] - b[j]).norm();
+    for (i, pa) in a.iter().take(na).enumerate() {
+        for (j, pb) in b.iter().take(nb).enumerate() {
+            let d = (pa - pb).norm();
             solver.set(i, j, if d <= gate_m { d } else { gate_m * 1e3 });
         }
     }
