@@ -37,7 +37,7 @@ use serde::Deserialize;
 
 pub use codec::{DecodeError, Kind, LoggedMessage, RAW_ENCODING, RAW_SCHEMA_ENCODING, Record};
 pub use foxglove::LogLevel;
-pub use reader::{LogReader, ReadError, log_files, read_log};
+pub use reader::{LogReader, ReadError, RecoverError, Recovered, log_files, read_log, recover};
 
 use sonic_ipc::{Decision, Detections, Odometry, Predictions, Scan, Tracks};
 

@@ -14,7 +14,7 @@ use serde_json::Value;
 use sonic_ipc::*;
 use sonicd::record::{
     Kind, LogLevel, LoggedMessage, RAW_ENCODING, RAW_SCHEMA_ENCODING, Record, Recorder,
-    RecorderConfig, log_files, read_log,
+    RecorderConfig, log_files, read_log, recover,
 };
 
 /// A fresh, empty directory for one test.
@@ -811,14 +811,15 @@ fn sigkill_leaves_a_file_readable_up_to_its_last_chunk() {
         .unwrap();
     let mut child = KillOnDrop(child);
     let stdout = child.0.stdout.take().unwrap();
-    let mut durable = 0;
+    let mut durable: u64 = 0;
     let mut flushes = 0;
     for line in BufReader::new(stdout).lines() {
         let line = line.unwrap();
         if let Some(n) = line.strip_prefix("durable ") {
             durable = n.parse().unwrap();
             flushes += 1;
-            if flushes == 8 {
+            // Enough chunks, and every kind at least twice in them.
+            if flushes >= 8 && durable >= 2 * Kind::ALL.len() as u64 {
                 break;
             }
         }
@@ -840,6 +841,23 @@ fn sigkill_leaves_a_file_readable_up_to_its_last_chunk() {
     let mut g = child_stream();
     for (i, m) in got.iter().enumerate() {
         assert_same(m, &g.message(i as u64), &format!("message {i}"));
+    }
+
+    // `recover` turns it into a complete, indexed file with the same messages.
+    let fixed = dir.join("recovered.mcap");
+    let done = recover(dir.join("killed.mcap"), &fixed).unwrap();
+    assert!(done.truncated);
+    let bytes = std::fs::read(&fixed).unwrap();
+    let summary = mcap::Summary::read(&bytes).unwrap().expect("a summary");
+    assert_eq!(summary.stats.unwrap().message_count, done.messages);
+    // Channels that had messages (here all but `foxglove/log`).
+    assert_eq!(summary.channels.len(), Kind::ALL.len() + 6);
+    let mut reader = read_log(&fixed).unwrap();
+    let again: Vec<_> = reader.by_ref().map(Result::unwrap).collect();
+    assert!(!reader.truncated());
+    assert_eq!(again.len(), got.len());
+    for (i, (a, b)) in again.iter().zip(&got).enumerate() {
+        assert_same(a, b, &format!("recovered message {i}"));
     }
 }
 

@@ -8,8 +8,8 @@ use mcap::McapError;
 use mcap::io::MessageReader;
 use mcap::sans_io::LinearReaderOptions;
 
-use super::Recorder;
 use super::codec::{DecodeError, Kind, LoggedMessage, RAW_ENCODING};
+use super::{RecordError, Recorder};
 
 /// A failure reading a log, naming the file and, where there is one, the channel.
 #[derive(Debug, thiserror::Error)]
@@ -78,20 +78,28 @@ pub struct LogReader {
     skipped: u64,
 }
 
-/// Opens a log file for reading; see [`LogReader`].
-pub fn read_log(path: impl AsRef<Path>) -> Result<LogReader, ReadError> {
-    let path = path.as_ref().to_path_buf();
-    let file = File::open(&path).map_err(|source| ReadError::Io {
-        path: path.clone(),
+/// Every mcap message of `path` in file order, stopping cleanly at a missing tail.
+fn messages(path: &Path) -> Result<MessageReader<BufReader<File>>, ReadError> {
+    let file = File::open(path).map_err(|source| ReadError::Io {
+        path: path.to_path_buf(),
         action: "opening",
         source,
     })?;
     // Checking a chunk's CRC before yielding any of it means a torn chunk yields nothing rather
     // than a few messages and then an error.
     let options = LinearReaderOptions::default().with_prevalidate_chunk_crcs(true);
+    Ok(MessageReader::new_with_options(
+        BufReader::with_capacity(256 * 1024, file),
+        options,
+    ))
+}
+
+/// Opens a log file for reading; see [`LogReader`].
+pub fn read_log(path: impl AsRef<Path>) -> Result<LogReader, ReadError> {
+    let path = path.as_ref().to_path_buf();
     Ok(LogReader {
+        inner: messages(&path)?,
         path,
-        inner: MessageReader::new_with_options(BufReader::with_capacity(256 * 1024, file), options),
         truncated: false,
         done: false,
         skipped: 0,
@@ -176,4 +184,88 @@ pub fn log_files(dir: impl AsRef<Path>, base_name: &str) -> Vec<PathBuf> {
         .map(|i| Recorder::file_path(dir, base_name, i))
         .take_while(|p| p.is_file())
         .collect()
+}
+
+/// What [`recover`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Recovered {
+    /// mcap messages copied, all channels.
+    pub messages: u64,
+    /// Whether the source lacked its footer.
+    pub truncated: bool,
+}
+
+/// A failure of [`recover`]: reading the source or writing the copy.
+#[derive(Debug, thiserror::Error)]
+pub enum RecoverError {
+    /// Reading the source.
+    #[error(transparent)]
+    Read(#[from] ReadError),
+    /// Writing the copy.
+    #[error(transparent)]
+    Write(#[from] RecordError),
+}
+
+/// Copies every message of `src` that survives (all of them, or those of the complete chunks of a
+/// file cut off by SIGKILL) into a complete, indexed mcap at `dst`, with the schemas and channels
+/// those messages use.
+///
+/// Foxglove and the mcap readers open an unfinished file too, but only by scanning all of it; the
+/// copy has its summary, so it opens at once and seeks.
+pub fn recover(src: impl AsRef<Path>, dst: impl AsRef<Path>) -> Result<Recovered, RecoverError> {
+    let (src, dst) = (src.as_ref(), dst.as_ref());
+    let write_err = |action: &'static str| {
+        move |source| RecordError::Mcap {
+            path: dst.to_path_buf(),
+            action,
+            channel: "-",
+            source,
+        }
+    };
+    let file = File::create(dst).map_err(|source| RecordError::Io {
+        path: dst.to_path_buf(),
+        action: "creating",
+        source,
+    })?;
+    let mut writer = mcap::WriteOptions::new()
+        .library(concat!(
+            "sonicd ",
+            env!("CARGO_PKG_VERSION"),
+            " (recovered)"
+        ))
+        .compression(Some(mcap::Compression::Zstd))
+        .compression_threads(0)
+        .create(std::io::BufWriter::new(file))
+        .map_err(write_err("starting the file"))?;
+    let mut done = Recovered {
+        messages: 0,
+        truncated: false,
+    };
+    for msg in messages(src)? {
+        match msg {
+            Ok(msg) => {
+                writer.write(&msg).map_err(write_err("writing a message"))?;
+                done.messages += 1;
+            }
+            Err(McapError::UnexpectedEof) => {
+                done.truncated = true;
+                break;
+            }
+            Err(source) => {
+                return Err(ReadError::Mcap {
+                    path: src.to_path_buf(),
+                    source,
+                }
+                .into());
+            }
+        }
+    }
+    writer.finish().map_err(write_err("writing the summary"))?;
+    let mut inner = writer.into_inner();
+    std::io::Write::flush(&mut inner).map_err(|source| RecordError::Io {
+        path: dst.to_path_buf(),
+        action: "flushing",
+        source,
+    })?;
+    Ok(done)
 }
