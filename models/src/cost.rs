@@ -238,3 +238,35 @@ mod tests {
         assert_eq!(out, CostOutput::default());
     }
 }
+
+#[cfg(test)]
+mod properties {
+    use proptest::prelude::*;
+
+    use super::*;
+    use crate::dtaci::PersonRadii;
+    use crate::predict::PersonPrediction;
+
+    proptest! {
+        /// The cost is 2.5 times the largest intrusion, never negative, and 0 once the robot is
+        /// farther from every circle than its threshold.
+        #[test]
+        fn cost_is_scaled_max_intrusion(people in prop::collection::vec((-3.0f64..3.0, -3.0f64..3.0, 0.3f64..0.5, -0.5f64..2.0), 0..20)) {
+            let mut preds = PredictionSet::default();
+            let mut radii = RadiusSet::default();
+            for (i, &(x, y, r, s)) in people.iter().enumerate() {
+                let pos = Vector2::new(x, y);
+                let future = core::array::from_fn(|k| pos + Vector2::new(0.2 * (k + 1) as f64, 0.0));
+                preds.people.push(PersonPrediction { id: i as u64, pos, radius_m: r, observed: true, reported: true, future }).unwrap();
+                radii.people.push(PersonRadii { id: i as u64, radii_m: [s; PRED_STEPS] }).unwrap();
+            }
+            let mut c = IntrusionCost::new(&CostConfig::default()).unwrap();
+            let mut out = CostOutput::default();
+            c.step(&CostInput { robot_pos: Vector2::zeros(), predictions: &preds, radii: &radii }, &mut out);
+            prop_assert!(out.max_intrusion_m >= 0.0);
+            prop_assert!((out.cost - 2.5 * out.max_intrusion_m).abs() < 1e-12);
+            c.step(&CostInput { robot_pos: Vector2::new(100.0, 100.0), predictions: &preds, radii: &radii }, &mut out);
+            prop_assert_eq!(out.cost, 0.0);
+        }
+    }
+}

@@ -781,3 +781,35 @@ mod tests {
         );
     }
 }
+
+#[cfg(test)]
+mod properties {
+    use proptest::prelude::*;
+
+    use super::*;
+    use crate::scan::ScanPoint;
+
+    fn any_range() -> impl Strategy<Value = f32> {
+        prop_oneof![6 => 0.0f32..15.0, 1 => Just(0.0f32), 1 => Just(f32::NAN), 1 => Just(f32::INFINITY), 1 => -5.0f32..0.0]
+    }
+
+    proptest! {
+        /// Whatever the scan holds (garbage ranges, unsorted or repeated angles), the detector
+        /// returns finite detections within capacity and never panics.
+        #[test]
+        fn any_scan_gives_finite_detections(points in prop::collection::vec((0.0f32..7.0, any_range()), 0..720)) {
+            let mut scan = Scan::default();
+            for (angle_rad, range_m) in points {
+                let _ = scan.points.push(ScanPoint { angle_rad, range_m, quality: 47 });
+            }
+            let mut d = GeometricDetector::new(&DetectorConfig::default()).unwrap();
+            let mut out = DetectionSet::default();
+            d.step(&scan, &mut out);
+            prop_assert!(out.detections.len() <= MAX_DETECTIONS);
+            for det in &out.detections {
+                prop_assert!(det.pos.x.is_finite() && det.pos.y.is_finite());
+                prop_assert!((0.0..=1.0).contains(&det.confidence));
+            }
+        }
+    }
+}

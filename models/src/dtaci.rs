@@ -456,3 +456,32 @@ mod tests {
         assert_eq!(run(), run());
     }
 }
+
+#[cfg(test)]
+mod properties {
+    use proptest::prelude::*;
+    use rand::SeedableRng;
+
+    use super::*;
+
+    proptest! {
+        /// After any sequence of scores the weights stay a mixture (positive, at least sigma / M,
+        /// summing to 1), the expert is valid and each threshold moved by at most gamma per update.
+        #[test]
+        fn weights_stay_a_distribution(scores in prop::collection::vec(prop_oneof![0.0f64..3.0, Just(1e6), Just(f64::NAN)], 1..200), seed in 0u64..1000) {
+            let cfg = DtAciConfig::default();
+            let mut rng = ChaCha8Rng::seed_from_u64(seed);
+            let mut l = Learner::new(0.3, &mut rng);
+            for s in scores {
+                let before = l.q;
+                l.update(s, &cfg, &mut rng);
+                prop_assert!(l.expert < EXPERTS);
+                prop_assert!((l.w.iter().sum::<f64>() - 1.0).abs() < 1e-9 || !l.scored);
+                for (k, w) in l.w.iter().enumerate() {
+                    prop_assert!(w.is_finite() && (!l.scored || *w >= cfg.sigma / EXPERTS as f64 - 1e-12), "w[{k}] = {w}");
+                    prop_assert!((l.q[k] - before[k]).abs() <= cfg.gammas[k] + 1e-12);
+                }
+            }
+        }
+    }
+}

@@ -362,3 +362,44 @@ mod tests {
         assert!((obs.humans[19][0] - 4.0).abs() < 1e-6);
     }
 }
+
+#[cfg(test)]
+mod properties {
+    use proptest::prelude::*;
+
+    use super::*;
+    use crate::dtaci::PersonRadii;
+    use crate::predict::PersonPrediction;
+
+    proptest! {
+        /// Rows are the reported people in range, nearest first, at most 20; every other row is
+        /// padding; scores are within [0, 1].
+        #[test]
+        fn rows_sorted_counted_and_padded(people in prop::collection::vec((-8.0f64..8.0, -8.0f64..8.0, any::<bool>(), -1.0f64..2.0), 0..40)) {
+            let mut preds = PredictionSet::default();
+            let mut radii = RadiusSet::default();
+            for (i, &(x, y, reported, s)) in people.iter().enumerate() {
+                let pos = Vector2::new(x, y);
+                preds.people.push(PersonPrediction { id: i as u64, pos, radius_m: 0.3, observed: true, reported, future: [pos; PRED_STEPS] }).unwrap();
+                radii.people.push(PersonRadii { id: i as u64, radii_m: [s; PRED_STEPS] }).unwrap();
+            }
+            let mut b = ObservationBuilder::new(&ObservationConfig::default()).unwrap();
+            let mut obs = Observation::default();
+            b.step(&ObservationInput { robot: RobotState::default(), predictions: &preds, radii: &radii }, &mut obs);
+            let expected = people.iter().filter(|p| p.2 && (p.0.hypot(p.1) - 0.6) <= 5.0).count().min(MAX_HUMANS);
+            prop_assert_eq!(obs.detected_human_num as usize, expected.max(1));
+            let mut last = 0.0f32;
+            for (i, row) in obs.humans.iter().enumerate() {
+                if i < expected {
+                    let d = row[0].hypot(row[1]);
+                    prop_assert!(d >= last);
+                    last = d;
+                    prop_assert!(row[HUMAN_POSITION_FEATURES..].iter().all(|s| (0.0..=1.0).contains(s)));
+                } else {
+                    prop_assert!(row[..HUMAN_POSITION_FEATURES].iter().all(|&v| v == MISSING_POSITION));
+                    prop_assert!(row[HUMAN_POSITION_FEATURES..].iter().all(|&v| v == MISSING_SCORE));
+                }
+            }
+        }
+    }
+}

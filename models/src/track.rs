@@ -529,3 +529,43 @@ mod tests {
         assert!(err.to_string().contains("tracker.gate_m"), "{err}");
     }
 }
+
+#[cfg(test)]
+mod properties {
+    use proptest::prelude::*;
+
+    use super::*;
+    use crate::detect::Detection;
+
+    proptest! {
+        /// Whatever the detections (clutter, NaN, repeated or backwards stamps): states stay
+        /// finite, capacity holds, and an id once gone never comes back.
+        #[test]
+        fn ids_never_recycled_and_states_finite(frames in prop::collection::vec((prop::collection::vec((-10.0f64..10.0, -10.0f64..10.0), 0..30), -0.5f64..1.0, any::<bool>()), 1..60)) {
+            let mut tracker = Tracker::new(&TrackerConfig::default()).unwrap();
+            let mut out = TrackSet::default();
+            let mut stamp = 0.0;
+            let mut gone = std::collections::HashSet::new();
+            let mut alive = std::collections::HashSet::new();
+            for (pts, dt, poison) in frames {
+                stamp += dt;
+                let mut d = DetectionSet { stamp_s: stamp, ..Default::default() };
+                for (x, y) in pts {
+                    d.detections.push(Detection { pos: Vector2::new(x, y), confidence: 1.0 }).unwrap();
+                }
+                if poison {
+                    d.detections.push(Detection { pos: Vector2::new(f64::NAN, 0.0), confidence: 1.0 }).unwrap();
+                }
+                tracker.step(&d, &mut out);
+                prop_assert!(out.tracks.len() <= MAX_TRACKS);
+                let now: std::collections::HashSet<u64> = out.tracks.iter().map(|t| t.id).collect();
+                for t in &out.tracks {
+                    prop_assert!(t.pos.iter().chain(t.vel.iter()).all(|v| v.is_finite()));
+                    prop_assert!(!gone.contains(&t.id), "id {} recycled", t.id);
+                }
+                gone.extend(alive.difference(&now).copied());
+                alive = now;
+            }
+        }
+    }
+}
