@@ -586,8 +586,14 @@ pub struct RadiusSample {
 
 /// Coverage of the ground-truth chain's DtACI, scored exactly where DtACI itself scores: the
 /// person was in sensor range at the step of the prediction and at every step up to the horizon.
-/// Also returns every sample (for the plot).
-pub fn ground_coverage(logs: &[StepLog], cov: &mut Coverage) -> Vec<RadiusSample> {
+/// `cov` holds the radius issued with the prediction (what the policy and the cost use);
+/// `at_score` the threshold in force when the score arrives h steps later, the one D.3 updates
+/// and calibrates. Also returns every `cov` sample (for the plot).
+pub fn ground_coverage(
+    logs: &[StepLog],
+    cov: &mut Coverage,
+    at_score: &mut Coverage,
+) -> Vec<RadiusSample> {
     let mut samples = Vec::new();
     for (t, step) in logs.iter().enumerate() {
         for e in step.ground.iter().filter(|e| e.pred.observed) {
@@ -605,6 +611,10 @@ pub fn ground_coverage(logs: &[StepLog], cov: &mut Coverage) -> Vec<RadiusSample
                 // Every step in between must be observed too (no gap).
                 let error_m = (p.pred.pos - e.pred.future[k]).norm();
                 cov.add(k, error_m, e.radii.radii_m[k]);
+                // The threshold in force just before the score: issued one step earlier.
+                if let Some(q) = logs[t + k].ground.iter().find(|x| x.pred.id == e.pred.id) {
+                    at_score.add(k, error_m, q.radii.radii_m[k]);
+                }
                 samples.push(RadiusSample {
                     id: e.pred.id as u32,
                     step: t,
@@ -676,8 +686,10 @@ pub struct Summary {
     pub prediction_ground: PredictionStats,
     /// CV on the tracks.
     pub prediction_perceived: PredictionStats,
-    /// DtACI on the true state (the trainer's path).
+    /// DtACI on the true state (the trainer's path), radius issued with the prediction.
     pub coverage_ground: Coverage,
+    /// DtACI on the true state, threshold in force when the score arrives.
+    pub coverage_ground_at_score: Coverage,
     /// DtACI on the tracks, against the tracks' own later positions.
     pub coverage_own: Coverage,
     /// DtACI on the tracks, against the true later positions.
@@ -699,7 +711,11 @@ pub fn measure(h: &Harness, seeds: impl IntoIterator<Item = u64>) -> anyhow::Res
             &mut s.prediction_ground,
             &mut s.prediction_perceived,
         );
-        let samples = ground_coverage(&logs, &mut s.coverage_ground);
+        let samples = ground_coverage(
+            &logs,
+            &mut s.coverage_ground,
+            &mut s.coverage_ground_at_score,
+        );
         if s.episodes == 0 {
             s.first_episode_samples = samples;
         }

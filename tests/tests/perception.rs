@@ -88,6 +88,15 @@ fn dtaci_covers_about_ninety_percent_on_the_true_state() {
             "horizon {}: coverage {c}",
             k + 1
         );
+        // The radius issued with the prediction (above) is scored h steps later against
+        // thresholds that moved in between; the threshold in force when the score arrives is
+        // the one D.3 calibrates, and it hits the goal.
+        let a = s.coverage_ground_at_score.rate(k);
+        assert!(
+            (0.88..=0.92).contains(&a),
+            "horizon {}: at scoring time {a}",
+            k + 1
+        );
     }
 }
 

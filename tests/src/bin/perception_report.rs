@@ -105,6 +105,10 @@ fn main() -> anyhow::Result<()> {
     both("DtACI coverage h=1..5, true state", &|s| {
         cov(&s.coverage_ground)
     });
+    both(
+        "DtACI coverage h=1..5, true state, threshold at scoring time",
+        &|s| cov(&s.coverage_ground_at_score),
+    );
     both("DtACI coverage h=1..5, tracks (vs own track)", &|s| {
         cov(&s.coverage_own)
     });
@@ -113,11 +117,12 @@ fn main() -> anyhow::Result<()> {
     });
     println!();
     println!(
-        "Long runs ({} x {} steps, in-distribution): DtACI coverage h=1..5, true state: {} ({} samples at h=5); tracks vs own track: {}; tracks vs truth: {}",
+        "Long runs ({} x {} steps, in-distribution): DtACI coverage h=1..5, true state: {} ({} samples at h=5); at scoring time: {}; tracks vs own track: {}; tracks vs truth: {}",
         long_sum.episodes,
         args.long_steps,
         cov(&long_sum.coverage_ground),
         long_sum.coverage_ground.samples[PRED_STEPS - 1],
+        cov(&long_sum.coverage_ground_at_score),
         cov(&long_sum.coverage_own),
         cov(&long_sum.coverage_truth)
     );
