@@ -45,7 +45,10 @@ const _: () = assert!(MAX_TRACKS <= MAX_ASSIGN && crate::detect::MAX_DETECTIONS 
 /// paper's recipe (large measurement and position process noise to absorb detection jitter, small
 /// velocity process noise so velocities stay smooth, large initial velocity covariance since a new
 /// track's velocity is unknown), scaled to SI units for a position-only state; the reference's
-/// R = 10, Q = diag(2, 1), P0 = 10 diag(1, 1000) are in its box-state units.
+/// R = 10, Q = diag(2, 1), P0 = 10 diag(1, 1000) are in its box-state units. Chosen on the
+/// simulator (notes/models.md): R std 0.1 m is three times the detector's median error, and against
+/// the earlier R 0.08 / Q 0.02 / 1.0 / P0 1.5 these values raise MOTA from 0.81 to 0.86 and cut ID
+/// switches by a third at the same velocity error.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrackerConfig {
@@ -83,11 +86,11 @@ impl Default for TrackerConfig {
             min_hits: 4,
             min_detection_ratio: 0.9,
             gate_m: 1.0,
-            measurement_std_m: 0.08,
-            position_noise_m2ps: 0.02,
-            velocity_noise_m2ps3: 1.0,
+            measurement_std_m: 0.1,
+            position_noise_m2ps: 0.1,
+            velocity_noise_m2ps3: 0.2,
             initial_position_std_m: 0.1,
-            initial_velocity_std_mps: 1.5,
+            initial_velocity_std_mps: 2.0,
             max_dt_s: 1.0,
             person_radius_m: 0.3,
         }
