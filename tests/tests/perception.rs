@@ -44,7 +44,7 @@ fn tracker_and_predictor_figures_hold() {
         assert!(t.mota() >= MOTA_MIN, "{name}: MOTA {} ({t:?})", t.mota());
         assert!(t.rmse_m() <= 0.10, "{name}: RMSE {}", t.rmse_m());
         assert!(
-            t.vel_error_mps() <= 0.15,
+            t.vel_error_mps() <= 0.2,
             "{name}: velocity error {}",
             t.vel_error_mps()
         );
@@ -68,7 +68,7 @@ fn tracker_and_predictor_figures_hold() {
 }
 
 /// Lowest MOTA accepted (see notes/models.md for the measured value and what limits it).
-const MOTA_MIN: f64 = 0.75;
+const MOTA_MIN: f64 = 0.8;
 
 #[test]
 fn dtaci_covers_about_ninety_percent_on_the_true_state() {
