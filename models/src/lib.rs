@@ -16,6 +16,7 @@ pub mod frames;
 pub mod hungarian;
 pub mod observation;
 pub mod pipeline;
+pub mod policy;
 pub mod predict;
 pub mod scan;
 pub mod synthetic;

@@ -8,6 +8,7 @@ pub mod orca;
 pub mod policy;
 pub mod render;
 pub mod social_force;
+pub mod sonic_env;
 pub mod trace;
 pub mod world;
 

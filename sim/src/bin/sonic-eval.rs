@@ -21,7 +21,7 @@ use sonic_sim::world::{Scenario, WorldConfig};
 #[derive(Parser, Debug)]
 #[command(version, about)]
 struct Args {
-    /// Robot policy: orca, sf or straight.
+    /// Robot policy: orca, sf, straight or onnx:PATH (a policy exported by sonic-train).
     #[arg(long, default_value = "orca")]
     policy: String,
     /// Scenario: in-distribution, rushing or social-force.
@@ -99,11 +99,25 @@ fn world_config(args: &Args) -> anyhow::Result<WorldConfig> {
     Ok(cfg)
 }
 
-fn policy_factory(name: &str) -> Result<impl Fn() -> Box<dyn RobotPolicy> + Sync, ConfigError> {
+type PolicyFactory = Box<dyn Fn() -> Box<dyn RobotPolicy> + Sync>;
+
+fn policy_factory(name: &str) -> Result<PolicyFactory, ConfigError> {
+    if let Some(path) = name.strip_prefix("onnx:") {
+        // A trained policy (sonic-train's export) behind the trainer's perception.
+        let path = PathBuf::from(path);
+        sonic_sim::sonic_env::onnx_robot(&path)
+            .map_err(|e| ConfigError::new("policy", name, format!("a loadable policy: {e}")))?;
+        return Ok(Box::new(move || match sonic_sim::sonic_env::onnx_robot(&path) {
+            Ok(p) => Box::new(p) as Box<dyn RobotPolicy>,
+            Err(_) => Box::new(sonic_sim::policy::StraightRobot),
+        }));
+    }
     baseline(name).ok_or_else(|| ConfigError::new("policy", name, "one of orca, sf, straight"))?;
     let name = name.to_owned();
     // Checked just above, so every later call succeeds.
-    Ok(move || baseline(&name).unwrap_or_else(|| Box::new(sonic_sim::policy::StraightRobot)))
+    Ok(Box::new(move || {
+        baseline(&name).unwrap_or_else(|| Box::new(sonic_sim::policy::StraightRobot))
+    }))
 }
 
 fn run(args: &Args) -> anyhow::Result<()> {

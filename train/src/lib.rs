@@ -1,0 +1,34 @@
+//! `sonic-train`: the offline PPO-Lagrangian trainer of the SoNIC policy (sonic-reference E, F)
+//! and its ONNX export. Only this crate depends on the training library (burn); the daemon runs
+//! the exported file through [`sonic_models::policy`].
+//!
+//! * [`config`]: every hyper-parameter, the paper's values and our tuned defaults, the variants;
+//! * [`net`]: the network of E in burn;
+//! * [`ppo`]: GAE, the combined advantage, the Lagrange multiplier, Adam, the global-norm clip;
+//! * [`trainer`]: vectorised envs, rollouts, PPO epochs, checkpoints and resume;
+//! * [`export`]: the actor as ONNX with metadata;
+//! * [`plot`]: CSV and PNG curves.
+
+pub mod config;
+pub mod export;
+pub mod net;
+pub mod plot;
+pub mod ppo;
+pub mod trainer;
+
+pub use config::{TrainConfig, Variant};
+pub use trainer::{TrainError, Trainer};
+
+/// Writes the actor of `trainer` to `path` as ONNX (see [`export`]).
+pub fn export_policy(trainer: &Trainer, path: &std::path::Path) -> Result<(), export::ExportError> {
+    let cfg = trainer.config();
+    export::export(
+        trainer.actor_critic(),
+        &cfg.net,
+        &export::ExportInfo {
+            config: cfg,
+            steps: trainer.steps_done(),
+        },
+        path,
+    )
+}

@@ -1,0 +1,137 @@
+//! Training curves: CSV and a PNG of four panels (reward; cost against the limit; lambda; SR and
+//! CR), drawn with the font embedded from `sim/assets` so that no font needs to be installed.
+
+use std::path::Path;
+use std::sync::OnceLock;
+
+use plotters::prelude::*;
+use plotters::style::{FontStyle, register_font};
+
+use crate::trainer::CurveRow;
+
+/// Failure to write a curve file.
+#[derive(Debug, thiserror::Error)]
+#[error("curves {path}: {message}")]
+pub struct PlotError {
+    /// The file.
+    pub path: String,
+    /// What went wrong.
+    pub message: String,
+}
+
+const FONT_FAMILY: &str = "sans-serif";
+static FONT_BYTES: &[u8] = include_bytes!("../../sim/assets/DejaVuSans.ttf");
+
+/// The CSV columns, in order.
+pub const CSV_HEADER: &str = "update,steps,wall_s,reward,cost,intrusion,cost_limit,lambda,sr,cr,tr,episodes,policy_loss,value_loss,cost_value_loss,grad_norm,approx_kl,steps_per_s,sim_s,act_s,learn_s";
+
+/// Writes `rows` as CSV to `path`.
+pub fn write_csv(rows: &[CurveRow], path: &Path) -> Result<(), PlotError> {
+    let mut s = String::from(CSV_HEADER);
+    s.push('\n');
+    for r in rows {
+        s.push_str(&format!(
+            "{},{},{:.1},{:.4},{:.4},{:.4},{},{:.5},{:.4},{:.4},{:.4},{},{:.5},{:.5},{:.5},{:.4},{:.5},{:.1},{:.3},{:.3},{:.3}\n",
+            r.update, r.steps, r.wall_s, r.reward, r.cost, r.intrusion, r.cost_limit, r.lambda,
+            r.sr, r.cr, r.tr, r.episodes, r.policy_loss, r.value_loss, r.cost_value_loss,
+            r.grad_norm, r.approx_kl, r.steps_per_s, r.sim_s, r.act_s, r.learn_s
+        ));
+    }
+    std::fs::write(path, s).map_err(|e| PlotError {
+        path: path.display().to_string(),
+        message: e.to_string(),
+    })
+}
+
+/// Draws the curves of `rows` against environment steps to a PNG at `path`.
+pub fn write_png(rows: &[CurveRow], path: &Path) -> Result<(), PlotError> {
+    let err = |m: String| PlotError {
+        path: path.display().to_string(),
+        message: m,
+    };
+    static REGISTERED: OnceLock<bool> = OnceLock::new();
+    if !*REGISTERED
+        .get_or_init(|| register_font(FONT_FAMILY, FontStyle::Normal, FONT_BYTES).is_ok())
+    {
+        return Err(err("the embedded font could not be parsed".into()));
+    }
+    let root = BitMapBackend::new(path, (1200, 900)).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+    let panels = root.split_evenly((2, 2));
+    let x_max = rows.last().map_or(1.0, |r| r.steps as f64).max(1.0);
+    type Series<'a> = Vec<(&'a str, RGBColor, Box<dyn Fn(&CurveRow) -> f64 + 'a>)>;
+    let specs: Vec<(&str, Series)> = vec![
+        (
+            "episode reward",
+            vec![("reward", BLUE, Box::new(|r: &CurveRow| r.reward))],
+        ),
+        (
+            "episode cost vs limit",
+            vec![
+                ("cost", RED, Box::new(|r: &CurveRow| r.cost)),
+                ("limit", BLACK, Box::new(|r: &CurveRow| r.cost_limit)),
+            ],
+        ),
+        (
+            "lambda",
+            vec![("lambda", MAGENTA, Box::new(|r: &CurveRow| r.lambda))],
+        ),
+        (
+            "success / collision rate",
+            vec![
+                ("SR", GREEN, Box::new(|r: &CurveRow| r.sr)),
+                ("CR", RED, Box::new(|r: &CurveRow| r.cr)),
+            ],
+        ),
+    ];
+    for (area, (title, series)) in panels.iter().zip(specs) {
+        let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+        for (_, _, f) in &series {
+            for r in rows {
+                let v = f(r);
+                if v.is_finite() {
+                    lo = lo.min(v);
+                    hi = hi.max(v);
+                }
+            }
+        }
+        if !lo.is_finite() {
+            (lo, hi) = (0.0, 1.0);
+        }
+        if hi - lo < 1e-9 {
+            hi = lo + 1.0;
+        }
+        let pad = 0.05 * (hi - lo);
+        let mut chart = ChartBuilder::on(area)
+            .caption(title, (FONT_FAMILY, 22))
+            .margin(10)
+            .x_label_area_size(35)
+            .y_label_area_size(60)
+            .build_cartesian_2d(0.0..x_max, (lo - pad)..(hi + pad))
+            .map_err(|e| err(e.to_string()))?;
+        chart
+            .configure_mesh()
+            .x_desc("environment steps")
+            .label_style((FONT_FAMILY, 14))
+            .draw()
+            .map_err(|e| err(e.to_string()))?;
+        for (name, color, f) in series {
+            chart
+                .draw_series(LineSeries::new(
+                    rows.iter().map(|r| (r.steps as f64, f(r))),
+                    color.stroke_width(2),
+                ))
+                .map_err(|e| err(e.to_string()))?
+                .label(name)
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
+        }
+        chart
+            .configure_series_labels()
+            .label_font((FONT_FAMILY, 14))
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(|e| err(e.to_string()))?;
+    }
+    root.present().map_err(|e| err(e.to_string()))
+}

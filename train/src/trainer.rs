@@ -1,0 +1,949 @@
+//! The PPO-Lagrangian training loop (sonic-reference F.2) over vectorised [`SonicEnv`]s.
+//!
+//! Determinism: every env has its own episode seeds and its own action-noise RNG, the envs step in
+//! parallel on rayon's pool and their results are gathered in env order, and the mini-batch order
+//! comes from the trainer's RNG. The same config gives the same run whatever the thread count.
+//!
+//! Part 1b fixes: the world never auto-resets, so the terminal transition's cost and the episode's
+//! last observation are the true ones; the episode stats feed lambda only once an episode has
+//! finished; lambda is projected to >= 0.
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::tensor::{Device, Tensor, TensorData};
+use nalgebra::Vector2;
+use rand::SeedableRng;
+use rand::seq::SliceRandom;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, StandardNormal};
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+use sonic_models::observation::OBS_LEN;
+use sonic_sim::sonic_env::{EnvError, SonicEnv};
+use sonic_sim::world::Event;
+
+use crate::config::{ConfigError, TrainConfig, Variant};
+use crate::net::{self, ActorCritic, CostCritic};
+use crate::ppo::{self, Adam, Lagrange};
+
+/// What can stop training.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// The configuration is invalid.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    /// The environment could not be built.
+    #[error("environment: {0}")]
+    Env(#[from] EnvError),
+    /// A checkpoint file could not be read or written.
+    #[error("checkpoint {path}: {message}")]
+    Checkpoint {
+        /// The file.
+        path: PathBuf,
+        /// What went wrong.
+        message: String,
+    },
+    /// The loss or the parameters became non-finite.
+    #[error("update {update}: {what} is not finite")]
+    NonFinite {
+        /// Update index.
+        update: u64,
+        /// Which quantity.
+        what: &'static str,
+    },
+}
+
+fn ckpt_err(path: &Path, e: impl std::fmt::Display) -> TrainError {
+    TrainError::Checkpoint {
+        path: path.to_owned(),
+        message: e.to_string(),
+    }
+}
+
+/// A ChaCha8 generator's full state as plain data.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RngState {
+    seed: [u8; 32],
+    stream: u64,
+    /// u128 as a decimal string (JSON numbers are not u128).
+    word_pos: String,
+}
+
+impl RngState {
+    fn of(rng: &ChaCha8Rng) -> Self {
+        Self {
+            seed: rng.get_seed(),
+            stream: rng.get_stream(),
+            word_pos: rng.get_word_pos().to_string(),
+        }
+    }
+
+    fn restore(&self) -> Result<ChaCha8Rng, String> {
+        let mut rng = ChaCha8Rng::from_seed(self.seed);
+        rng.set_stream(self.stream);
+        let pos: u128 = self
+            .word_pos
+            .parse()
+            .map_err(|_| format!("rng word_pos {:?} is not an integer", self.word_pos))?;
+        rng.set_word_pos(pos);
+        Ok(rng)
+    }
+}
+
+/// How an episode ended.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+pub enum Outcome {
+    /// Reached the goal.
+    Success,
+    /// Hit a human.
+    Collision,
+    /// Ran out of time.
+    Timeout,
+}
+
+/// A finished training episode.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeStat {
+    /// Sum of rewards (as trained on, penalty included).
+    pub reward: f64,
+    /// Sum of costs (the constrained cost of the variant).
+    pub cost: f64,
+    /// Sum of intrusion costs (C.2), whatever the variant.
+    pub intrusion: f64,
+    /// Steps.
+    pub length: u32,
+    /// Final event.
+    pub outcome: Outcome,
+}
+
+/// One env's bookkeeping; enough to rebuild it exactly from a checkpoint (the episode is replayed
+/// from its seed and actions).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct SlotState {
+    episode_seed: u64,
+    episodes_started: u64,
+    actions: Vec<[f64; 2]>,
+    reward: f64,
+    cost: f64,
+    intrusion: f64,
+    hidden: Vec<f32>,
+    mask: f32,
+    rng: RngState,
+}
+
+struct Slot {
+    env: SonicEnv,
+    rng: ChaCha8Rng,
+    state: SlotState,
+}
+
+/// The seed of env `env`'s `k`-th training episode: below 2^32, so never a test seed
+/// (sonic_sim::eval::episode_seed).
+pub fn training_seed(seed: u64, num_envs: usize, env: usize, k: u64) -> u64 {
+    seed.wrapping_mul(1_000_003)
+        .wrapping_add(env as u64)
+        .wrapping_add(num_envs as u64 * k)
+        & 0xFFFF_FFFF
+}
+
+/// One row of the training curves.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct CurveRow {
+    /// Update index (1-based).
+    pub update: u64,
+    /// Environment steps so far.
+    pub steps: u64,
+    /// Wall time of this process's training so far.
+    pub wall_s: f64,
+    /// Mean episode reward of the last 100 episodes.
+    pub reward: f64,
+    /// Mean episode cost of the last 100 episodes.
+    pub cost: f64,
+    /// Mean episode intrusion cost (C.2) of the last 100 episodes.
+    pub intrusion: f64,
+    /// Cost limit.
+    pub cost_limit: f64,
+    /// Lagrange multiplier after this update.
+    pub lambda: f64,
+    /// Success rate of the last 100 episodes.
+    pub sr: f64,
+    /// Collision rate of the last 100 episodes.
+    pub cr: f64,
+    /// Timeout rate of the last 100 episodes.
+    pub tr: f64,
+    /// Episodes finished so far.
+    pub episodes: u64,
+    /// Mean PPO policy loss.
+    pub policy_loss: f64,
+    /// Mean value loss.
+    pub value_loss: f64,
+    /// Mean cost value loss.
+    pub cost_value_loss: f64,
+    /// Mean actor-critic gradient norm before clipping.
+    pub grad_norm: f64,
+    /// Mean approximate KL(old || new).
+    pub approx_kl: f64,
+    /// Environment steps per second in this update.
+    pub steps_per_s: f64,
+    /// Seconds stepping the environments (simulation and perception).
+    pub sim_s: f64,
+    /// Seconds of policy inference during the rollout.
+    pub act_s: f64,
+    /// Seconds of learning (GAE and PPO epochs).
+    pub learn_s: f64,
+}
+
+/// Checkpoint metadata (the weights are in a binary file beside it).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+struct CheckpointMeta {
+    config: TrainConfig,
+    update: u64,
+    steps: u64,
+    lagrange: Lagrange,
+    rng: RngState,
+    slots: Vec<SlotState>,
+    episodes: VecDeque<EpisodeStat>,
+    episodes_total: u64,
+    curves: Vec<CurveRow>,
+    ac_adam_t: u64,
+    cost_adam_t: u64,
+    /// Sizes of the tensors in weights.bin, in order: actor-critic params, cost critic params,
+    /// actor-critic Adam m and v, cost critic Adam m and v.
+    tensor_sizes: Vec<usize>,
+}
+
+/// Rollout storage for one update, time-major (index t * E + e).
+struct Rollout {
+    obs: Vec<[f32; OBS_LEN]>,
+    masks: Vec<f32>,
+    actions: Vec<[f64; 2]>,
+    logp: Vec<f64>,
+    values: Vec<f64>,
+    cvalues: Vec<f64>,
+    rewards: Vec<f64>,
+    costs: Vec<f64>,
+    dones: Vec<bool>,
+    h0: Vec<f32>,
+}
+
+/// The trainer: networks, optimisers, envs and statistics.
+pub struct Trainer {
+    cfg: TrainConfig,
+    device: Device,
+    ac: ActorCritic,
+    cost: CostCritic,
+    ac_params: Vec<Vec<f32>>,
+    cost_params: Vec<Vec<f32>>,
+    ac_adam: Adam,
+    cost_adam: Adam,
+    lagrange: Lagrange,
+    rng: ChaCha8Rng,
+    slots: Vec<Slot>,
+    episodes: VecDeque<EpisodeStat>,
+    episodes_total: u64,
+    update: u64,
+    steps: u64,
+    curves: Vec<CurveRow>,
+    started: Instant,
+    wall_offset_s: f64,
+}
+
+/// Episodes kept for the statistics (the reference logs the last 100 rewards).
+const STATS_WINDOW: usize = 100;
+
+impl Trainer {
+    /// A fresh run of `cfg`.
+    pub fn new(cfg: &TrainConfig) -> Result<Self, TrainError> {
+        cfg.validate()?;
+        let mut cfg = cfg.clone();
+        cfg.env.perception.aci_inputs = cfg.variant.aci_inputs();
+        let device = Device::flex().autodiff();
+        let mut init_rng = ChaCha8Rng::seed_from_u64(cfg.seed);
+        let ac = ActorCritic::new(&cfg.net, &mut init_rng, &device);
+        let cost = CostCritic::new(&cfg.net, &mut init_rng, &device);
+        let ac_params: Vec<Vec<f32>> = net::flatten(&ac).into_iter().map(|p| p.values).collect();
+        let cost_params: Vec<Vec<f32>> =
+            net::flatten(&cost).into_iter().map(|p| p.values).collect();
+        let sizes = |p: &[Vec<f32>]| p.iter().map(Vec::len).collect::<Vec<_>>();
+        let ac_adam = Adam::new(cfg.ppo.lr, cfg.ppo.adam_eps, &sizes(&ac_params));
+        let cost_adam = Adam::new(cfg.ppo.cost_lr, cfg.ppo.adam_eps, &sizes(&cost_params));
+        let lagrange = Lagrange::new(
+            if cfg.variant.constrained() {
+                cfg.lagrange.init
+            } else {
+                0.0
+            },
+            cfg.lagrange.lr,
+        );
+        let template = SonicEnv::new(&cfg.env)?;
+        let n = cfg.ppo.num_envs;
+        let slots = (0..n)
+            .map(|i| {
+                let rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ (0xac7 << 32 | i as u64));
+                let mut slot = Slot {
+                    env: template.clone(),
+                    state: SlotState {
+                        episode_seed: 0,
+                        episodes_started: 0,
+                        actions: Vec::new(),
+                        reward: 0.0,
+                        cost: 0.0,
+                        intrusion: 0.0,
+                        hidden: vec![0.0; cfg.net.gru],
+                        mask: 0.0,
+                        rng: RngState::of(&rng),
+                    },
+                    rng,
+                };
+                start_episode(&mut slot, &cfg, i);
+                slot
+            })
+            .collect();
+        Ok(Self {
+            rng: ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed_ba7c),
+            cfg,
+            device,
+            ac,
+            cost,
+            ac_params,
+            cost_params,
+            ac_adam,
+            cost_adam,
+            lagrange,
+            slots,
+            episodes: VecDeque::new(),
+            episodes_total: 0,
+            update: 0,
+            steps: 0,
+            curves: Vec::new(),
+            started: Instant::now(),
+            wall_offset_s: 0.0,
+        })
+    }
+
+    /// The configuration in force (with the variant's perception settings applied).
+    pub fn config(&self) -> &TrainConfig {
+        &self.cfg
+    }
+
+    /// Changes the run's length (a resumed run may be extended).
+    pub fn set_total_steps(&mut self, steps: u64) {
+        self.cfg.total_steps = steps;
+    }
+
+    /// Updates done.
+    pub fn updates_done(&self) -> u64 {
+        self.update
+    }
+
+    /// Environment steps done.
+    pub fn steps_done(&self) -> u64 {
+        self.steps
+    }
+
+    /// The Lagrange multiplier.
+    pub fn lambda(&self) -> f64 {
+        self.lagrange.value
+    }
+
+    /// The training curves so far.
+    pub fn curves(&self) -> &[CurveRow] {
+        &self.curves
+    }
+
+    /// The actor-critic network.
+    pub fn actor_critic(&self) -> &ActorCritic {
+        &self.ac
+    }
+
+    /// Actor-critic parameters (flat, visiting order).
+    pub fn actor_params(&self) -> &[Vec<f32>] {
+        &self.ac_params
+    }
+
+    /// Cost critic parameters (flat, visiting order).
+    pub fn cost_params(&self) -> &[Vec<f32>] {
+        &self.cost_params
+    }
+
+    /// Finished episodes, most recent last (at most 100).
+    pub fn recent_episodes(&self) -> &VecDeque<EpisodeStat> {
+        &self.episodes
+    }
+
+    fn mean_cost_window(&self) -> Option<f64> {
+        let w = self.cfg.lagrange.window.min(self.episodes.len());
+        if w == 0 {
+            return None;
+        }
+        Some(
+            self.episodes
+                .iter()
+                .rev()
+                .take(w)
+                .map(|e| e.cost)
+                .sum::<f64>()
+                / w as f64,
+        )
+    }
+
+    /// One update: a rollout of `rollout_len` steps in every env, then lambda, then the PPO epochs.
+    pub fn update(&mut self) -> Result<CurveRow, TrainError> {
+        let t_start = Instant::now();
+        let (rollout, last_obs, sim_s, act_s) = self.rollout();
+        let t_learn = Instant::now();
+        let e = self.cfg.ppo.num_envs;
+        let t_len = self.cfg.ppo.rollout_len;
+        // Bootstrap values V(s_T), V_c(s_T) with the state after the last step.
+        let h_last: Vec<f32> = self
+            .slots
+            .iter()
+            .flat_map(|s| s.state.hidden.iter().copied())
+            .collect();
+        let masks_last: Vec<f32> = self.slots.iter().map(|s| s.state.mask).collect();
+        let (_, last_v, last_cv, _) = self.act_batch(&last_obs, &h_last, &masks_last);
+        // GAE per env, reward and cost (F.2 step 3).
+        let n = e * t_len;
+        let (mut adv_r, mut ret_r) = (vec![0.0; n], vec![0.0; n]);
+        let (mut adv_c, mut ret_c) = (vec![0.0; n], vec![0.0; n]);
+        let p = &self.cfg.ppo;
+        for env in 0..e {
+            let col = |v: &[f64]| (0..t_len).map(|t| v[t * e + env]).collect::<Vec<f64>>();
+            let dones: Vec<bool> = (0..t_len).map(|t| rollout.dones[t * e + env]).collect();
+            let (mut a, mut r) = (vec![0.0; t_len], vec![0.0; t_len]);
+            ppo::gae(
+                &col(&rollout.rewards),
+                &col(&rollout.values),
+                &dones,
+                last_v[env],
+                p.gamma,
+                p.gae_lambda,
+                &mut a,
+                &mut r,
+            );
+            let (mut ac, mut rc) = (vec![0.0; t_len], vec![0.0; t_len]);
+            ppo::gae(
+                &col(&rollout.costs),
+                &col(&rollout.cvalues),
+                &dones,
+                last_cv[env],
+                p.gamma,
+                p.gae_lambda,
+                &mut ac,
+                &mut rc,
+            );
+            for t in 0..t_len {
+                adv_r[t * e + env] = a[t];
+                ret_r[t * e + env] = r[t];
+                adv_c[t * e + env] = ac[t];
+                ret_c[t * e + env] = rc[t];
+            }
+        }
+        // Lambda first (F.2 step 5.1), on the mean cost of recent finished episodes.
+        if self.cfg.variant.constrained() {
+            let jc = self.mean_cost_window();
+            self.lagrange.update(jc, self.cfg.lagrange.cost_limit);
+        }
+        ppo::normalise(&mut adv_r);
+        ppo::normalise(&mut adv_c);
+        let lambda = self.lagrange.value;
+        let adv: Vec<f64> = adv_r
+            .iter()
+            .zip(&adv_c)
+            .map(|(&r, &c)| ppo::combined_advantage(r, c, lambda))
+            .collect();
+        let losses = self.ppo_epochs(&rollout, &adv, &ret_r, &ret_c)?;
+        let learn_s = t_learn.elapsed().as_secs_f64();
+        self.update += 1;
+        self.steps += n as u64;
+        let row = self.curve_row(
+            losses,
+            n as f64 / t_start.elapsed().as_secs_f64(),
+            sim_s,
+            act_s,
+            learn_s,
+        );
+        self.curves.push(row.clone());
+        Ok(row)
+    }
+
+    fn curve_row(
+        &self,
+        losses: [f64; 5],
+        steps_per_s: f64,
+        sim_s: f64,
+        act_s: f64,
+        learn_s: f64,
+    ) -> CurveRow {
+        let k = self.episodes.len().max(1) as f64;
+        let frac = |o: Outcome| self.episodes.iter().filter(|e| e.outcome == o).count() as f64 / k;
+        let mean = |f: fn(&EpisodeStat) -> f64| self.episodes.iter().map(f).sum::<f64>() / k;
+        CurveRow {
+            update: self.update,
+            steps: self.steps,
+            wall_s: self.wall_offset_s + self.started.elapsed().as_secs_f64(),
+            reward: mean(|e| e.reward),
+            cost: mean(|e| e.cost),
+            intrusion: mean(|e| e.intrusion),
+            cost_limit: self.cfg.lagrange.cost_limit,
+            lambda: self.lagrange.value,
+            sr: frac(Outcome::Success),
+            cr: frac(Outcome::Collision),
+            tr: frac(Outcome::Timeout),
+            episodes: self.episodes_total,
+            policy_loss: losses[0],
+            value_loss: losses[1],
+            cost_value_loss: losses[2],
+            grad_norm: losses[3],
+            approx_kl: losses[4],
+            steps_per_s,
+            sim_s,
+            act_s,
+            learn_s,
+        }
+    }
+
+    /// Policy inference for a batch of envs: returns (means, values, cost values, next states).
+    fn act_batch(
+        &self,
+        obs: &[[f32; OBS_LEN]],
+        hidden: &[f32],
+        masks: &[f32],
+    ) -> (Vec<[f64; 2]>, Vec<f64>, Vec<f64>, Vec<f32>) {
+        let b = obs.len();
+        let ac = self.ac.valid();
+        let cost = self.cost.valid();
+        let device = Device::flex();
+        let cfg = &self.cfg.net;
+        let o = net::obs_tensor(obs, &device);
+        let h = Tensor::<2>::from_data(TensorData::new(hidden.to_vec(), [b, cfg.gru]), &device);
+        let m = Tensor::<2>::from_data(TensorData::new(masks.to_vec(), [b, 1]), &device);
+        let h = h * m;
+        let x = ac.trunk.features(cfg, o.clone());
+        let h_next = ac.trunk.gru(cfg, x, h.clone());
+        let heads = ac.heads(h_next.clone());
+        // The cost critic runs on the actor's state (E "Cost critic"); its own next state is
+        // discarded.
+        let xc = cost.trunk.features(cfg, o);
+        let hc = cost.trunk.gru(cfg, xc, h);
+        let cv = cost.value(hc);
+        let to_vec = |t: Tensor<2>| t.into_data().try_to_vec::<f32>().unwrap_or_default();
+        let mean = to_vec(heads.mean);
+        let means = (0..b)
+            .map(|i| [f64::from(mean[2 * i]), f64::from(mean[2 * i + 1])])
+            .collect();
+        let values = to_vec(heads.value).into_iter().map(f64::from).collect();
+        let cvalues = to_vec(cv).into_iter().map(f64::from).collect();
+        (means, values, cvalues, to_vec(h_next))
+    }
+
+    fn rollout(&mut self) -> (Rollout, Vec<[f32; OBS_LEN]>, f64, f64) {
+        let e = self.cfg.ppo.num_envs;
+        let t_len = self.cfg.ppo.rollout_len;
+        let g = self.cfg.net.gru;
+        let std = self.cfg.ppo.action_std;
+        let mut ro = Rollout {
+            obs: Vec::with_capacity(e * t_len),
+            masks: Vec::with_capacity(e * t_len),
+            actions: Vec::with_capacity(e * t_len),
+            logp: Vec::with_capacity(e * t_len),
+            values: Vec::with_capacity(e * t_len),
+            cvalues: Vec::with_capacity(e * t_len),
+            rewards: Vec::with_capacity(e * t_len),
+            costs: Vec::with_capacity(e * t_len),
+            dones: Vec::with_capacity(e * t_len),
+            h0: self
+                .slots
+                .iter()
+                .flat_map(|s| s.state.hidden.iter().copied())
+                .collect(),
+        };
+        let (mut sim_s, mut act_s) = (0.0, 0.0);
+        let cfg = self.cfg.clone();
+        for _ in 0..t_len {
+            let t0 = Instant::now();
+            let obs: Vec<[f32; OBS_LEN]> = self
+                .slots
+                .iter()
+                .map(|s| s.env.observation().as_flat())
+                .collect();
+            let hidden: Vec<f32> = self
+                .slots
+                .iter()
+                .flat_map(|s| s.state.hidden.iter().copied())
+                .collect();
+            let masks: Vec<f32> = self.slots.iter().map(|s| s.state.mask).collect();
+            let (means, values, cvalues, h_next) = self.act_batch(&obs, &hidden, &masks);
+            act_s += t0.elapsed().as_secs_f64();
+            let t1 = Instant::now();
+            let results: Vec<StepResult> = self
+                .slots
+                .par_iter_mut()
+                .enumerate()
+                .map(|(i, slot)| {
+                    slot.state
+                        .hidden
+                        .copy_from_slice(&h_next[i * g..(i + 1) * g]);
+                    step_slot(slot, &cfg, i, means[i], std)
+                })
+                .collect();
+            sim_s += t1.elapsed().as_secs_f64();
+            for (i, r) in results.into_iter().enumerate() {
+                ro.obs.push(obs[i]);
+                ro.masks.push(masks[i]);
+                ro.actions.push(r.action);
+                ro.logp.push(r.logp);
+                ro.values.push(values[i]);
+                ro.cvalues.push(cvalues[i]);
+                ro.rewards.push(r.reward);
+                ro.costs.push(r.cost);
+                ro.dones.push(r.finished.is_some());
+                if let Some(stat) = r.finished {
+                    self.episodes.push_back(stat);
+                    self.episodes_total += 1;
+                    if self.episodes.len() > STATS_WINDOW {
+                        self.episodes.pop_front();
+                    }
+                }
+            }
+        }
+        let last_obs = self
+            .slots
+            .iter()
+            .map(|s| s.env.observation().as_flat())
+            .collect();
+        (ro, last_obs, sim_s, act_s)
+    }
+
+    /// The PPO epochs (F.2 step 5). Returns mean [policy loss, value loss, cost value loss,
+    /// grad norm, approx KL].
+    fn ppo_epochs(
+        &mut self,
+        ro: &Rollout,
+        adv: &[f64],
+        ret_r: &[f64],
+        ret_c: &[f64],
+    ) -> Result<[f64; 5], TrainError> {
+        let p = self.cfg.ppo.clone();
+        let net_cfg = self.cfg.net;
+        let e = p.num_envs;
+        let t_len = p.rollout_len;
+        let per = e / p.minibatches;
+        let g = net_cfg.gru;
+        let mut sums = [0.0f64; 5];
+        let mut count = 0.0f64;
+        let mut order: Vec<usize> = (0..e).collect();
+        let dev = self.device.clone();
+        let std = p.action_std as f32;
+        for _ in 0..p.epochs {
+            order.shuffle(&mut self.rng);
+            for mb in order.chunks(per) {
+                let b = mb.len();
+                let idx: Vec<usize> = (0..t_len)
+                    .flat_map(|t| mb.iter().map(move |&env| t * e + env))
+                    .collect();
+                let pick_f32 = |v: &[f64]| idx.iter().map(|&i| v[i] as f32).collect::<Vec<_>>();
+                let obs_rows: Vec<[f32; OBS_LEN]> = idx.iter().map(|&i| ro.obs[i]).collect();
+                let obs = net::obs_tensor(&obs_rows, &dev);
+                let h0: Vec<f32> = mb
+                    .iter()
+                    .flat_map(|&env| ro.h0[env * g..(env + 1) * g].iter().copied())
+                    .collect();
+                let h0 = Tensor::<2>::from_data(TensorData::new(h0, [b, g]), &dev);
+                let masks: Vec<f32> = idx.iter().map(|&i| ro.masks[i]).collect();
+                let masks = Tensor::<2>::from_data(TensorData::new(masks, [idx.len(), 1]), &dev);
+                let actions: Vec<f32> = idx
+                    .iter()
+                    .flat_map(|&i| [ro.actions[i][0] as f32, ro.actions[i][1] as f32])
+                    .collect();
+                let actions =
+                    Tensor::<2>::from_data(TensorData::new(actions, [idx.len(), 2]), &dev);
+                let col =
+                    |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [idx.len()]), &dev);
+                let old_logp = col(pick_f32(&ro.logp));
+                let old_v = col(pick_f32(&ro.values));
+                let adv_t = col(pick_f32(adv));
+                let ret_t = col(pick_f32(ret_r));
+                let ret_ct = col(pick_f32(ret_c));
+
+                let (outs, _) =
+                    self.ac
+                        .trunk
+                        .sequence(&net_cfg, obs.clone(), h0.clone(), masks.clone(), t_len);
+                let heads = self.ac.heads(outs);
+                let z = (actions - heads.mean) / std;
+                let logp: Tensor<1> = (z.clone() * z).sum_dim(1).reshape([idx.len()]) * (-0.5)
+                    - 2.0 * (std.ln() + 0.5 * (2.0 * std::f32::consts::PI).ln());
+                let log_ratio = logp - old_logp;
+                let ratio = log_ratio.clone().exp();
+                let surr1 = ratio.clone() * adv_t.clone();
+                let surr2 = ratio.clamp(1.0 - p.clip as f32, 1.0 + p.clip as f32) * adv_t;
+                let policy_loss = surr1.min_pair(surr2).mean().neg();
+                let v: Tensor<1> = heads.value.reshape([idx.len()]);
+                let v_clip =
+                    old_v.clone() + (v.clone() - old_v).clamp(-(p.clip as f32), p.clip as f32);
+                let l1 = (v - ret_t.clone()).powi_scalar(2);
+                let l2 = (v_clip - ret_t).powi_scalar(2);
+                let value_loss = l1.max_pair(l2).mean() * 0.5;
+                let (couts, _) = self.cost.trunk.sequence(&net_cfg, obs, h0, masks, t_len);
+                let vc: Tensor<1> = self.cost.value(couts).reshape([idx.len()]);
+                let cost_loss = (vc - ret_ct).powi_scalar(2).mean() * 0.5;
+                let loss = value_loss.clone() * (p.value_coef as f32)
+                    + policy_loss.clone()
+                    + cost_loss.clone() * (p.cost_value_coef as f32);
+                let scalar = |t: Tensor<1>| f64::from(t.into_scalar::<f32>());
+                let loss_v = scalar(loss.clone());
+                if !loss_v.is_finite() {
+                    return Err(TrainError::NonFinite {
+                        update: self.update,
+                        what: "loss",
+                    });
+                }
+                let kl = scalar((ratio_kl(log_ratio)).mean());
+                let grads = loss.backward();
+                let mut g_ac = net::gradients(&self.ac, &grads);
+                let mut g_cost = net::gradients(&self.cost, &grads);
+                let norm = ppo::clip_global_norm(&mut g_ac, p.max_grad_norm);
+                ppo::clip_global_norm(&mut g_cost, p.cost_max_grad_norm);
+                if !norm.is_finite() {
+                    return Err(TrainError::NonFinite {
+                        update: self.update,
+                        what: "gradient norm",
+                    });
+                }
+                self.ac_adam.step(&mut self.ac_params, &g_ac);
+                self.cost_adam.step(&mut self.cost_params, &g_cost);
+                self.ac = net::load(self.ac.clone(), &self.ac_params);
+                self.cost = net::load(self.cost.clone(), &self.cost_params);
+                sums[0] += scalar(policy_loss);
+                sums[1] += scalar(value_loss);
+                sums[2] += scalar(cost_loss);
+                sums[3] += norm;
+                sums[4] += kl;
+                count += 1.0;
+            }
+        }
+        Ok(sums.map(|s| s / count.max(1.0)))
+    }
+
+    /// Writes a checkpoint into `dir` (`checkpoint.json` + `weights.bin`, replaced atomically).
+    pub fn save(&self, dir: &Path) -> Result<(), TrainError> {
+        std::fs::create_dir_all(dir).map_err(|e| ckpt_err(dir, e))?;
+        let tensors: Vec<&Vec<f32>> = self
+            .ac_params
+            .iter()
+            .chain(&self.cost_params)
+            .chain(&self.ac_adam.m)
+            .chain(&self.ac_adam.v)
+            .chain(&self.cost_adam.m)
+            .chain(&self.cost_adam.v)
+            .collect();
+        let meta = CheckpointMeta {
+            config: self.cfg.clone(),
+            update: self.update,
+            steps: self.steps,
+            lagrange: self.lagrange.clone(),
+            rng: RngState::of(&self.rng),
+            slots: self
+                .slots
+                .iter()
+                .map(|s| SlotState {
+                    rng: RngState::of(&s.rng),
+                    ..s.state.clone()
+                })
+                .collect(),
+            episodes: self.episodes.clone(),
+            episodes_total: self.episodes_total,
+            curves: self.curves.clone(),
+            ac_adam_t: self.ac_adam.t,
+            cost_adam_t: self.cost_adam.t,
+            tensor_sizes: tensors.iter().map(|t| t.len()).collect(),
+        };
+        let mut bytes = Vec::with_capacity(tensors.iter().map(|t| t.len() * 4).sum());
+        for t in tensors {
+            for v in t {
+                bytes.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+        let w = dir.join("weights.bin");
+        let m = dir.join("checkpoint.json");
+        let json = serde_json::to_vec(&meta).map_err(|e| ckpt_err(&m, e))?;
+        write_atomic(&w, &bytes)?;
+        write_atomic(&m, &json)?;
+        Ok(())
+    }
+
+    /// Resumes the run saved in `dir`: the networks, optimisers, lambda, RNGs, statistics and every
+    /// env's episode (replayed from its seed and actions) are as they were.
+    pub fn resume(dir: &Path) -> Result<Self, TrainError> {
+        let m = dir.join("checkpoint.json");
+        let w = dir.join("weights.bin");
+        let json = std::fs::read(&m).map_err(|e| ckpt_err(&m, e))?;
+        let meta: CheckpointMeta = serde_json::from_slice(&json).map_err(|e| ckpt_err(&m, e))?;
+        let bytes = std::fs::read(&w).map_err(|e| ckpt_err(&w, e))?;
+        let mut t = Self::new(&meta.config)?;
+        let total: usize = meta.tensor_sizes.iter().sum();
+        if bytes.len() != total * 4 {
+            return Err(ckpt_err(
+                &w,
+                format!("{} bytes, expected {}", bytes.len(), total * 4),
+            ));
+        }
+        let mut tensors = Vec::with_capacity(meta.tensor_sizes.len());
+        let mut at = 0;
+        for &n in &meta.tensor_sizes {
+            let v: Vec<f32> = bytes[at..at + 4 * n]
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect();
+            at += 4 * n;
+            tensors.push(v);
+        }
+        let (na, nc) = (t.ac_params.len(), t.cost_params.len());
+        if tensors.len() != 3 * (na + nc) {
+            return Err(ckpt_err(
+                &w,
+                format!(
+                    "{} tensors, expected {} for this network",
+                    tensors.len(),
+                    3 * (na + nc)
+                ),
+            ));
+        }
+        let mut it = tensors.into_iter();
+        let mut take = |k: usize| (&mut it).take(k).collect::<Vec<_>>();
+        t.ac_params = take(na);
+        t.cost_params = take(nc);
+        t.ac_adam.m = take(na);
+        t.ac_adam.v = take(na);
+        t.cost_adam.m = take(nc);
+        t.cost_adam.v = take(nc);
+        t.ac_adam.t = meta.ac_adam_t;
+        t.cost_adam.t = meta.cost_adam_t;
+        let check = |fresh: &[Vec<f32>], loaded: &[Vec<f32>]| {
+            fresh.iter().zip(loaded).all(|(a, b)| a.len() == b.len())
+        };
+        let fresh_ac: Vec<Vec<f32>> = net::flatten(&t.ac).into_iter().map(|p| p.values).collect();
+        if !check(&fresh_ac, &t.ac_params) {
+            return Err(ckpt_err(&w, "tensor sizes do not match the network"));
+        }
+        t.ac = net::load(t.ac.clone(), &t.ac_params);
+        t.cost = net::load(t.cost.clone(), &t.cost_params);
+        t.update = meta.update;
+        t.steps = meta.steps;
+        t.lagrange = meta.lagrange;
+        t.rng = meta.rng.restore().map_err(|e| ckpt_err(&m, e))?;
+        t.episodes = meta.episodes;
+        t.episodes_total = meta.episodes_total;
+        t.wall_offset_s = meta.curves.last().map_or(0.0, |c| c.wall_s);
+        t.curves = meta.curves;
+        if meta.slots.len() != t.slots.len() {
+            return Err(ckpt_err(&m, "env count does not match the config"));
+        }
+        for (slot, state) in t.slots.iter_mut().zip(meta.slots) {
+            slot.rng = state.rng.restore().map_err(|e| ckpt_err(&m, e))?;
+            slot.env.reset(state.episode_seed);
+            for a in &state.actions {
+                slot.env.step(Vector2::new(a[0], a[1]));
+            }
+            slot.state = state;
+        }
+        Ok(t)
+    }
+}
+
+fn ratio_kl(log_ratio: Tensor<1>) -> Tensor<1> {
+    // k3 estimator of KL(old || new): (r - 1) - log r.
+    (log_ratio.clone().exp() - 1.0) - log_ratio
+}
+
+fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
+    let tmp = path.with_extension("tmp");
+    std::fs::write(&tmp, bytes).map_err(|e| ckpt_err(&tmp, e))?;
+    std::fs::rename(&tmp, path).map_err(|e| ckpt_err(path, e))
+}
+
+struct StepResult {
+    action: [f64; 2],
+    logp: f64,
+    reward: f64,
+    cost: f64,
+    finished: Option<EpisodeStat>,
+}
+
+fn start_episode(slot: &mut Slot, cfg: &TrainConfig, env: usize) {
+    let k = slot.state.episodes_started;
+    slot.state.episode_seed = training_seed(cfg.seed, cfg.ppo.num_envs, env, k);
+    slot.state.episodes_started += 1;
+    slot.state.actions.clear();
+    slot.state.reward = 0.0;
+    slot.state.cost = 0.0;
+    slot.state.intrusion = 0.0;
+    slot.state.mask = 0.0;
+    slot.env.reset(slot.state.episode_seed);
+}
+
+/// Samples an action around `mean`, steps the env, and resets it when the episode ends.
+fn step_slot(
+    slot: &mut Slot,
+    cfg: &TrainConfig,
+    env: usize,
+    mean: [f64; 2],
+    std: f64,
+) -> StepResult {
+    let noise: [f64; 2] = [
+        StandardNormal.sample(&mut slot.rng),
+        StandardNormal.sample(&mut slot.rng),
+    ];
+    let action = [mean[0] + std * noise[0], mean[1] + std * noise[1]];
+    // The log-prob is that of the unclipped sample (E "Action distribution"); the world clips.
+    let logp = ppo::gaussian_log_prob(&action, &mean, std);
+    let out = slot.env.step(Vector2::new(action[0], action[1]));
+    slot.state.actions.push(action);
+    slot.state.mask = 1.0;
+    let intrusion = out.cost;
+    let cost = match cfg.variant {
+        Variant::CrlCollision => {
+            if out.event == Event::Collision {
+                1.0
+            } else {
+                0.0
+            }
+        }
+        _ => intrusion,
+    };
+    let reward = match cfg.variant {
+        Variant::RlAciPenalty => out.reward - cfg.penalty_coef * intrusion,
+        _ => out.reward,
+    };
+    slot.state.reward += reward;
+    slot.state.cost += cost;
+    slot.state.intrusion += intrusion;
+    let finished = out.done.then(|| {
+        let outcome = match out.event {
+            Event::Collision => Outcome::Collision,
+            Event::ReachGoal => Outcome::Success,
+            _ => Outcome::Timeout,
+        };
+        EpisodeStat {
+            reward: slot.state.reward,
+            cost: slot.state.cost,
+            intrusion: slot.state.intrusion,
+            length: slot.state.actions.len() as u32,
+            outcome,
+        }
+    });
+    if finished.is_some() {
+        start_episode(slot, cfg, env);
+    }
+    StepResult {
+        action,
+        logp,
+        reward,
+        cost,
+        finished,
+    }
+}

@@ -1,0 +1,125 @@
+//! End-to-end checks of the trainer: a tiny run moves its losses and lambda the right way, and a
+//! resumed run equals an uninterrupted one.
+
+use sonic_train::net::NetConfig;
+use sonic_train::{TrainConfig, Trainer, Variant};
+
+/// A small world and network so that a few updates take seconds.
+fn tiny() -> TrainConfig {
+    let mut cfg = TrainConfig::default();
+    cfg.net = NetConfig {
+        robot: 16,
+        embed1: 16,
+        embed2: 16,
+        heads: 2,
+        spatial: 16,
+        hr: 8,
+        enc: 8,
+        gru: 16,
+        out: 16,
+        mlp: 16,
+    };
+    cfg.preset = "tiny".into();
+    cfg.env.world.humans.count = 5;
+    cfg.env.world.arena_half_m = 3.0;
+    cfg.env.world.robot.min_start_goal_m = 3.0;
+    cfg.env.world.timeout_s = 10.0;
+    cfg.ppo.num_envs = 4;
+    cfg.ppo.rollout_len = 16;
+    cfg.ppo.minibatches = 2;
+    cfg.ppo.epochs = 2;
+    cfg.ppo.lr = 1e-3;
+    cfg.ppo.cost_lr = 1e-3;
+    cfg.lagrange.lr = 0.05;
+    cfg.checkpoint_every = 1;
+    cfg
+}
+
+#[test]
+fn tiny_run_moves_losses_and_lambda_the_right_way() {
+    // Cost limit 0: every intrusion is a violation, so lambda must rise from 0.1.
+    let mut cfg = tiny();
+    cfg.lagrange.cost_limit = 0.0;
+    let mut t = Trainer::new(&cfg).unwrap();
+    let mut rows = Vec::new();
+    for _ in 0..12 {
+        rows.push(t.update().unwrap());
+    }
+    assert!(
+        rows.iter()
+            .all(|r| r.policy_loss.is_finite() && r.value_loss.is_finite())
+    );
+    assert!(
+        t.recent_episodes().len() > 3,
+        "episodes finish in the tiny world"
+    );
+    let first = rows.iter().find(|r| r.episodes > 0).unwrap().lambda;
+    assert!(t.lambda() > first, "lambda rose: {first} -> {}", t.lambda());
+    let v0 = (rows[0].value_loss + rows[1].value_loss) / 2.0;
+    let v1 = (rows[10].value_loss + rows[11].value_loss) / 2.0;
+    assert!(v1 < v0, "value loss fell: {v0} -> {v1}");
+    let c0 = rows[0].cost_value_loss;
+    let c1 = rows[11].cost_value_loss;
+    assert!(c1 < c0, "cost value loss fell: {c0} -> {c1}");
+
+    // A limit nobody reaches: lambda falls and is projected at 0, never below.
+    let mut cfg = tiny();
+    cfg.lagrange.cost_limit = 1e5;
+    cfg.lagrange.lr = 0.1;
+    let mut t = Trainer::new(&cfg).unwrap();
+    for _ in 0..6 {
+        t.update().unwrap();
+    }
+    assert_eq!(t.lambda(), 0.0);
+
+    // Unconstrained variants keep lambda at 0.
+    let mut cfg = tiny();
+    cfg.variant = Variant::RlAci;
+    let mut t = Trainer::new(&cfg).unwrap();
+    t.update().unwrap();
+    assert_eq!(t.lambda(), 0.0);
+}
+
+#[test]
+fn resume_equals_uninterrupted() {
+    let cfg = tiny();
+    let dir = std::env::temp_dir().join(format!("sonic-train-resume-{}", std::process::id()));
+    let mut straight = Trainer::new(&cfg).unwrap();
+    for _ in 0..4 {
+        straight.update().unwrap();
+    }
+    let mut first = Trainer::new(&cfg).unwrap();
+    for _ in 0..2 {
+        first.update().unwrap();
+    }
+    first.save(&dir).unwrap();
+    drop(first);
+    let mut resumed = Trainer::resume(&dir).unwrap();
+    assert_eq!(resumed.updates_done(), 2);
+    for _ in 0..2 {
+        resumed.update().unwrap();
+    }
+    assert_eq!(resumed.actor_params(), straight.actor_params());
+    assert_eq!(resumed.cost_params(), straight.cost_params());
+    assert_eq!(resumed.lambda(), straight.lambda());
+    assert_eq!(resumed.steps_done(), straight.steps_done());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn same_config_same_run_whatever_the_thread_count() {
+    let cfg = tiny();
+    let run = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new()
+            .num_threads(threads)
+            .build()
+            .unwrap();
+        pool.install(|| {
+            let mut t = Trainer::new(&cfg).unwrap();
+            t.update().unwrap();
+            t.update().unwrap();
+            t.actor_params().to_vec()
+        })
+    };
+    assert_eq!(run(1), run(2));
+}
