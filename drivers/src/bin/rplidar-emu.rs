@@ -1,1 +1,133 @@
-fn main() {}
+//! `rplidar-emu --pty`: an emulated RPLIDAR A1 on a pseudo-terminal, scanning a fixed scene of a
+//! few walking people in a room with the simulated LiDAR. Prints the pty path and stays up for
+//! successive clients until interrupted.
+
+use std::path::PathBuf;
+use std::time::Duration;
+
+use anyhow::{Context, bail};
+use clap::Parser;
+use nalgebra::Vector2;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use sonic_drivers::rplidar::{Emulator, EmulatorConfig, Faults};
+use sonic_models::scan::Scan;
+use sonic_sim::lidar::{LaserPose, Lidar, LidarConfig, PersonShape, Wall};
+
+/// How often the emulator logs its counters.
+const REPORT_PERIOD: Duration = Duration::from_secs(10);
+
+#[derive(Parser, Debug)]
+#[command(about = "Emulated RPLIDAR A1 on a pty, scanning a simulated scene")]
+struct Args {
+    /// Serve on a new pseudo-terminal (the only transport).
+    #[arg(long)]
+    pty: bool,
+    /// Also keep a symlink to the pty here (as a udev rule would, e.g. /tmp/rplidar).
+    #[arg(long)]
+    link: Option<PathBuf>,
+    /// Revolutions per second.
+    #[arg(long, default_value_t = 10.0)]
+    rate_hz: f64,
+    /// Seed of the LiDAR noise and the fault injector.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Probability of a noise burst before a frame.
+    #[arg(long, default_value_t = 0.0)]
+    noise_prob: f64,
+    /// Probability that a byte is dropped.
+    #[arg(long, default_value_t = 0.0)]
+    drop_byte_prob: f64,
+    /// Probability that a frame's checksum (check bit) is broken.
+    #[arg(long, default_value_t = 0.0)]
+    bad_checksum_prob: f64,
+}
+
+/// Three people walking on circles around the laser in a 10 m x 8 m room.
+fn scene(rate_hz: f64, seed: u64) -> anyhow::Result<impl FnMut(f64, &mut Scan) + Send + 'static> {
+    let config = LidarConfig {
+        beams: 720,
+        scan_rate_hz: rate_hz,
+        legs: true,
+        walls: vec![
+            Wall {
+                a: [-5.0, -4.0],
+                b: [5.0, -4.0],
+            },
+            Wall {
+                a: [5.0, -4.0],
+                b: [5.0, 4.0],
+            },
+            Wall {
+                a: [5.0, 4.0],
+                b: [-5.0, 4.0],
+            },
+            Wall {
+                a: [-5.0, 4.0],
+                b: [-5.0, -4.0],
+            },
+        ],
+        ..LidarConfig::default()
+    };
+    let lidar = Lidar::new(&config).context("simulated LiDAR config")?;
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    // (orbit radius m, angular speed rad/s, phase rad)
+    let walkers = [(1.5, 0.6, 0.0), (2.5, -0.4, 2.0), (3.5, 0.3, 4.0)];
+    Ok(move |t: f64, scan: &mut Scan| {
+        let people = walkers.map(|(r, w, phase)| {
+            let a = phase + w * t;
+            let pos = Vector2::new(r * a.cos(), r * a.sin());
+            let vel = Vector2::new(-r * w * a.sin(), r * w * a.cos());
+            PersonShape {
+                pos,
+                vel,
+                radius_m: 0.3,
+                walked_m: (r * w * t).abs(),
+            }
+        });
+        lidar.scan(&LaserPose::default(), &people, &mut rng, t, scan);
+    })
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_writer(std::io::stderr)
+        .init();
+    let args = Args::parse();
+    if !args.pty {
+        bail!("pass --pty: the emulator serves on a pseudo-terminal");
+    }
+    let source = scene(args.rate_hz, args.seed)?;
+    let emu = Emulator::spawn(
+        EmulatorConfig {
+            scan_rate_hz: args.rate_hz,
+            seed: args.seed,
+            link: args.link.clone(),
+            ..EmulatorConfig::default()
+        },
+        source,
+    )
+    .context("starting the emulator")?;
+    emu.set_faults(Faults {
+        noise_prob: args.noise_prob,
+        noise_burst: 8,
+        drop_byte_prob: args.drop_byte_prob,
+        bad_checksum_prob: args.bad_checksum_prob,
+    });
+    println!("{}", emu.pty_path().display());
+    if let Some(link) = &args.link {
+        println!("{}", link.display());
+    }
+    loop {
+        std::thread::sleep(REPORT_PERIOD);
+        let s = emu.stats();
+        tracing::info!(
+            requests = s.requests,
+            scans = s.scans,
+            revolutions = s.revolutions,
+            bytes_sent = s.bytes_sent,
+            hangups = s.hangups,
+            "rplidar-emu"
+        );
+    }
+}
