@@ -1,4 +1,9 @@
 //! sonicd: composes the pipeline stages in time. Nodes exchange `sonic-ipc` messages over iceoryx2;
 //! the recorder writes every topic to mcap for post-mortems and replay.
 
+pub mod config;
+pub mod mode;
+pub mod nodes;
 pub mod record;
+pub mod runtime;
+pub mod sim;

@@ -30,6 +30,11 @@ pub struct Header {
     /// Stamp of the scan this message was computed from (equals `stamp_ns` for a scan), so that
     /// every stage downstream can tell how old its data is.
     pub source_stamp_ns: u64,
+    /// Episode number: a node that sees it change forgets its state (tracks, DtACI, the policy's
+    /// memory), so back-to-back simulated episodes never leak into each other. 0 on the robot.
+    pub epoch: u32,
+    /// Explicit padding (the struct is shared memory: no implicit holes).
+    pub reserved: u32,
 }
 
 /// One laser reading.
@@ -139,6 +144,14 @@ pub struct Track {
     pub pos_m: [f32; 2],
     /// Filtered velocity in the world frame.
     pub vel_mps: [f32; 2],
+    /// Estimated body radius.
+    pub radius_m: f32,
+    /// 1 when a detection updated the track this scan (0 while it coasts on its prediction).
+    pub observed: u32,
+    /// 1 when the track is confirmed and shown to the policy.
+    pub reported: u32,
+    /// Explicit padding.
+    pub reserved: u32,
 }
 
 /// The confirmed tracks after one scan (`sonic/tracks`).
@@ -163,10 +176,14 @@ pub struct Prediction {
     pub id: u64,
     /// Current position in the world frame.
     pub pos_m: [f32; 2],
+    /// Estimated body radius.
+    pub radius_m: f32,
+    /// 1 when shown to the policy (the track is confirmed).
+    pub reported: u32,
     /// Predicted positions at t + k dt, k = 1..5, world frame.
     pub future_m: [[f32; 2]; PRED_STEPS],
     /// DtACI uncertainty radius per horizon, metres.
-    pub radius_m: [f32; PRED_STEPS],
+    pub uncertainty_m: [f32; PRED_STEPS],
 }
 
 /// Predictions for every tracked person (`sonic/predictions`).
@@ -357,13 +374,67 @@ pub struct StageLatency {
     pub overruns: u32,
 }
 
-/// A node's periodic report (`sonic/health`).
+/// The nodes of sonicd.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum NodeId {
+    /// LiDAR driver, or the simulator.
+    Lidar = 1,
+    /// Detect and track.
+    Perception = 2,
+    /// Predict and DtACI.
+    Prediction = 3,
+    /// Observation and policy.
+    Decision = 4,
+    /// Smoothing, Mecanum kinematics, motor board.
+    Actuation = 5,
+    /// Fault detection; its reports drive actuation.
+    Supervisor = 6,
+    /// mcap recorder.
+    Recorder = 7,
+}
+
+impl NodeId {
+    /// All nodes.
+    pub const ALL: [NodeId; 7] = [
+        NodeId::Lidar,
+        NodeId::Perception,
+        NodeId::Prediction,
+        NodeId::Decision,
+        NodeId::Actuation,
+        NodeId::Supervisor,
+        NodeId::Recorder,
+    ];
+
+    /// The name used on the command line (`sonicd node NAME`) and in status.
+    pub fn name(self) -> &'static str {
+        match self {
+            NodeId::Lidar => "lidar",
+            NodeId::Perception => "perception",
+            NodeId::Prediction => "prediction",
+            NodeId::Decision => "decision",
+            NodeId::Actuation => "actuation",
+            NodeId::Supervisor => "supervisor",
+            NodeId::Recorder => "recorder",
+        }
+    }
+
+    /// From its wire value.
+    pub fn from_u32(v: u32) -> Option<Self> {
+        Self::ALL.into_iter().find(|n| *n as u32 == v)
+    }
+}
+
+/// A node's periodic report (`sonic/health`). The supervisor's reports carry the fault verdict
+/// the actuation node obeys, once per control period.
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[type_name("sonic::Health::v1")]
 #[repr(C)]
 pub struct Health {
     /// Header.
     pub header: Header,
+    /// [`NodeId`] of the reporting node.
+    pub node: u32,
     /// [`Mode`] in force (decision and supervisor reports).
     pub mode: u32,
     /// Active [`Fault`] bits.

@@ -78,9 +78,10 @@ impl<T> Topic<T> {
     }
 }
 
-/// Publishers and subscribers a topic admits: one live producer plus replay, and every node, the
-/// recorder, `sonicctl` and tests as readers.
-const MAX_PUBLISHERS: usize = 4;
+/// Publishers and subscribers a topic admits: every node may report on `sonic/health`, and
+/// `sonicctl` instances and tests come and go on top; readers are every node, the recorder,
+/// `sonicctl` and tests.
+const MAX_PUBLISHERS: usize = 12;
 const MAX_SUBSCRIBERS: usize = 16;
 const MAX_NODES: usize = 32;
 

@@ -21,3 +21,6 @@ pub const WHEELS: Topic<WheelCommand> = Topic::new("sonic/wheels", 4);
 pub const COMMAND: Topic<Command> = Topic::new("sonic/command", 16);
 /// Node health and the supervisor's fault state.
 pub const HEALTH: Topic<Health> = Topic::new("sonic/health", 16);
+/// The simulated clock under `sonicd --sim`: one tick per control period, in lockstep with the
+/// world (absent on the robot, where nodes use the monotonic clock).
+pub const CLOCK: Topic<Header> = Topic::new("sonic/clock", 16);

@@ -1,0 +1,218 @@
+//! `sonicctl`: the operator's command line for a running sonicd. Commands are sent on
+//! `sonic/command` and each waits until the daemon shows it took effect (the decision node's mode
+//! and goal, or the supervisor's estop fault), so a command to a daemon that is not running fails
+//! instead of vanishing.
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+use std::time::{Duration, Instant};
+
+use clap::{Parser, Subcommand};
+use sonic_ipc::services::{COMMAND, DECISION, HEALTH};
+use sonic_ipc::{self as ipc, Command, CommandKind, Fault, Mode, NodeId};
+
+/// Control a running sonicd.
+#[derive(Parser, Debug)]
+#[command(version, about)]
+struct Args {
+    /// iceoryx2 configuration file (as given to sonicd).
+    #[arg(long, global = true)]
+    ipc_config: Option<PathBuf>,
+    /// How long to wait for the daemon to react.
+    #[arg(long, global = true, default_value_t = 3.0)]
+    timeout_s: f64,
+    #[command(subcommand)]
+    command: Cmd,
+}
+
+#[derive(Subcommand, Debug)]
+enum Cmd {
+    /// Mode, faults, people tracked, rates and per-stage latency.
+    Status,
+    /// Drive to a goal (world frame, metres).
+    Goal {
+        /// x.
+        x: f32,
+        /// y.
+        y: f32,
+    },
+    /// Switch mode: stop, long-range or manual.
+    Mode {
+        /// Mode name.
+        name: String,
+    },
+    /// Teleop velocity in manual mode (world frame, m/s; valid for the dead-man timeout).
+    Teleop {
+        /// vx.
+        vx: f32,
+        /// vy.
+        vy: f32,
+    },
+    /// Latch an emergency stop.
+    Estop,
+    /// Release the emergency stop.
+    Reset,
+}
+
+fn main() -> ExitCode {
+    // iceoryx2 logs to stdout on its own; keep it to errors unless IOX2_LOG_LEVEL says otherwise.
+    iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
+    let args = Args::parse();
+    match run(&args) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("sonicctl: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn run(args: &Args) -> anyhow::Result<()> {
+    let node = ipc::node(
+        &format!("sonicctl-{}", std::process::id()),
+        args.ipc_config.as_deref(),
+    )?;
+    let timeout = Duration::from_secs_f64(args.timeout_s);
+    let (decisions, health) = (DECISION.inbox(&node)?, HEALTH.inbox(&node)?);
+    let (decisions, health) = (&decisions, &health);
+    let send = |kind: CommandKind, xy: [f32; 2]| -> anyhow::Result<()> {
+        let out = COMMAND.outbox(&node)?;
+        let mut cmd = Command {
+            kind: kind as u32,
+            xy,
+            ..Command::default()
+        };
+        cmd.header.stamp_ns = sonicd::runtime::monotonic_ns();
+        out.publish(&cmd)?;
+        // Keep the publisher (and its sample) alive until the daemon has read it: wait for the
+        // effect below while `out` is still in scope.
+        std::thread::sleep(Duration::from_millis(1));
+        Ok(())
+    };
+    let until = |what: &str,
+                 mut done: Box<dyn FnMut() -> anyhow::Result<bool> + '_>|
+     -> anyhow::Result<()> {
+        let deadline = Instant::now() + timeout;
+        while Instant::now() < deadline {
+            if done()? {
+                println!("ok: {what}");
+                return Ok(());
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        anyhow::bail!("no sign of {what} within {timeout:?}: is sonicd running?")
+    };
+    let decision_shows = |mode: Mode, goal: Option<[f32; 2]>| {
+        move || -> anyhow::Result<bool> {
+            Ok(decisions
+                .latest()?
+                .is_some_and(|d| d.mode == mode as u32 && goal.is_none_or(|g| d.goal_m == g)))
+        }
+    };
+    let estop_is = |on: bool| {
+        move || -> anyhow::Result<bool> {
+            let mut seen = None;
+            health.drain(|h| {
+                if h.node == NodeId::Supervisor as u32 && h.header.seq > 0 {
+                    seen = Some(h.faults & Fault::Estop as u32 != 0);
+                }
+            })?;
+            Ok(seen == Some(on))
+        }
+    };
+    match &args.command {
+        Cmd::Status => status(health, timeout),
+        Cmd::Goal { x, y } => {
+            send(CommandKind::Goal, [*x, *y])?;
+            until(
+                "goal mode with the new goal",
+                Box::new(decision_shows(Mode::Goal, Some([*x, *y]))),
+            )
+        }
+        Cmd::Mode { name } => {
+            let (kind, mode) = match name.as_str() {
+                "stop" => (CommandKind::Stop, Mode::Stop),
+                "long-range" => (CommandKind::LongRange, Mode::LongRange),
+                "manual" => (CommandKind::Manual, Mode::Manual),
+                other => {
+                    anyhow::bail!("unknown mode `{other}`: expected stop, long-range or manual")
+                }
+            };
+            send(kind, [0.0; 2])?;
+            until(
+                &format!("{name} mode"),
+                Box::new(decision_shows(mode, None)),
+            )
+        }
+        Cmd::Teleop { vx, vy } => {
+            send(CommandKind::Teleop, [*vx, *vy])?;
+            println!("sent teleop ({vx}, {vy}) m/s");
+            Ok(())
+        }
+        Cmd::Estop => {
+            send(CommandKind::Estop, [0.0; 2])?;
+            until("the estop latched", Box::new(estop_is(true)))
+        }
+        Cmd::Reset => {
+            send(CommandKind::Reset, [0.0; 2])?;
+            until("the estop released", Box::new(estop_is(false)))
+        }
+    }
+}
+
+fn status(health: &ipc::Inbox<ipc::Health>, timeout: Duration) -> anyhow::Result<()> {
+    // Node reports come once a second; the supervisor's verdicts every control period.
+    let deadline = Instant::now() + timeout.min(Duration::from_millis(1500));
+    let mut latest: [Option<ipc::Health>; 8] = [None; 8];
+    let mut verdict = None;
+    while Instant::now() < deadline {
+        health.drain(|h| {
+            // Verdicts (seq > 0) carry mode, faults and people; the once-a-second reports latency.
+            if h.node == NodeId::Supervisor as u32 && h.header.seq > 0 {
+                verdict = Some(*h);
+            }
+            if let Some(slot) = latest
+                .get_mut(h.node as usize)
+                .filter(|_| h.stage_count > 0)
+            {
+                *slot = Some(*h);
+            }
+        })?;
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let Some(sup) = verdict else {
+        anyhow::bail!("no report from the supervisor: is sonicd running?");
+    };
+    let mode =
+        Mode::from_u32(sup.mode).map_or("unknown".to_owned(), |m| format!("{m:?}").to_lowercase());
+    let faults: Vec<&str> = Fault::in_bits(sup.faults).map(Fault::name).collect();
+    println!("mode: {mode}");
+    println!(
+        "faults: {}",
+        if faults.is_empty() {
+            "none".to_owned()
+        } else {
+            faults.join(", ")
+        }
+    );
+    println!("people tracked: {}", sup.people);
+    println!(
+        "{:<12} {:>9} {:>9} {:>9} {:>7} {:>9}",
+        "stage", "p50 (us)", "p99 (us)", "max (us)", "n", "overruns"
+    );
+    for id in NodeId::ALL {
+        let Some(h) = latest[id as usize] else {
+            continue;
+        };
+        for s in &h.stages[..(h.stage_count as usize).min(ipc::MAX_STAGES)] {
+            let name = String::from_utf8_lossy(&s.name)
+                .trim_end_matches('\0')
+                .to_owned();
+            println!(
+                "{name:<12} {:>9.1} {:>9.1} {:>9.1} {:>7} {:>9}",
+                s.p50_us, s.p99_us, s.max_us, s.count, s.overruns
+            );
+        }
+    }
+    Ok(())
+}

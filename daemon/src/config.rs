@@ -1,0 +1,355 @@
+//! sonicd's configuration: `config/sonicd.toml` is embedded as the defaults; a file given at start
+//! overrides any subset of it. Unknown fields and out-of-range values are errors naming the field.
+
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+use sonic_models::actuation::ActuatorConfig;
+use sonic_models::pipeline::PerceptionConfig;
+
+/// The shipped configuration, which is also the set of defaults.
+pub const DEFAULT_TOML: &str = include_str!("../../config/sonicd.toml");
+
+/// A configuration problem, naming where it is.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("cannot read config {path}: {source}")]
+    Read {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The file is not valid TOML or has unknown or mistyped fields.
+    #[error("config {origin}: {message}")]
+    Parse {
+        /// The file, or "embedded defaults".
+        origin: String,
+        /// The parser's message (it names the field and line).
+        message: String,
+    },
+    /// A value is out of its range.
+    #[error("config field `{field}` = {value}: expected {expected}")]
+    Range {
+        /// Dotted field name.
+        field: String,
+        /// The value given.
+        value: String,
+        /// The allowed range.
+        expected: String,
+    },
+}
+
+/// Robot geometry and limits.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RobotConfig {
+    /// Robot radius.
+    pub radius_m: f64,
+    /// Speed limit after the policy.
+    pub max_speed_mps: f64,
+    /// Comfort acceleration limit.
+    pub max_accel_mps2: f64,
+    /// Stops reach zero within this time.
+    pub stop_within_s: f64,
+    /// Margin of the person-too-close stop.
+    pub person_margin_m: f64,
+}
+
+/// Mecanum base geometry.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct BaseConfig {
+    /// Wheel radius.
+    pub wheel_radius_m: f64,
+    /// Half the distance between front and rear axles.
+    pub half_wheelbase_m: f64,
+    /// Half the distance between left and right wheels.
+    pub half_track_m: f64,
+    /// Wheel speed limit.
+    pub max_wheel_radps: f64,
+}
+
+/// Loop rates.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RatesConfig {
+    /// Actuation rate.
+    pub actuation_hz: f64,
+    /// Decision period without a model.
+    pub decision_dt_s: f64,
+    /// Expected scan rate.
+    pub scan_hz: f64,
+}
+
+/// Serial devices.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct DevicesConfig {
+    /// RPLIDAR serial port.
+    pub lidar: String,
+    /// Motor board serial port.
+    pub motor: String,
+}
+
+/// The policy.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct PolicyConfig {
+    /// ONNX file; empty selects the ORCA planner.
+    pub model: String,
+}
+
+/// Operating modes.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct ModesConfig {
+    /// Mode at start-up.
+    pub initial: String,
+    /// Look-ahead of the long-range mode's goal.
+    pub long_range_ahead_m: f64,
+    /// Teleop dead-man timeout.
+    pub manual_timeout_s: f64,
+}
+
+/// Supervisor thresholds.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct SupervisorConfig {
+    /// Scan staleness, in scan periods.
+    pub stale_scan_periods: f64,
+    /// Prediction staleness.
+    pub stale_predictions_s: f64,
+    /// Decision staleness.
+    pub stale_decision_s: f64,
+    /// Motor board timeout.
+    pub motor_timeout_s: f64,
+    /// Heartbeat timeout.
+    pub dead_node_s: f64,
+}
+
+/// The mcap recorder.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RecorderConfig {
+    /// Record at all.
+    pub enabled: bool,
+    /// Log folder.
+    pub dir: PathBuf,
+    /// Rotate files at this size.
+    pub max_file_mb: u64,
+}
+
+/// Everything sonicd reads at start.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct Config {
+    /// Robot.
+    pub robot: RobotConfig,
+    /// Base.
+    pub base: BaseConfig,
+    /// Rates.
+    pub rates: RatesConfig,
+    /// Devices.
+    pub devices: DevicesConfig,
+    /// Policy.
+    pub policy: PolicyConfig,
+    /// Modes.
+    pub modes: ModesConfig,
+    /// Supervisor.
+    pub supervisor: SupervisorConfig,
+    /// Recorder.
+    pub recorder: RecorderConfig,
+    /// Perception stages (defaults of `sonic-models`).
+    #[serde(default)]
+    pub perception: PerceptionConfig,
+}
+
+fn parse(origin: &str, text: &str) -> Result<toml::Table, ConfigError> {
+    text.parse::<toml::Table>().map_err(|e| ConfigError::Parse {
+        origin: origin.to_owned(),
+        message: e.message().to_owned(),
+    })
+}
+
+/// Overlays `over` onto `base`, table by table.
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (key, value) in over {
+        match (base.get_mut(&key), value) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(key, v);
+            }
+        }
+    }
+}
+
+fn range(field: &str, value: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
+    if value.is_finite() && (lo..=hi).contains(&value) {
+        Ok(())
+    } else {
+        Err(ConfigError::Range {
+            field: field.into(),
+            value: value.to_string(),
+            expected: format!("[{lo}, {hi}]"),
+        })
+    }
+}
+
+impl Config {
+    /// The embedded defaults.
+    pub fn embedded() -> Result<Self, ConfigError> {
+        Self::from_overrides("embedded defaults", "")
+    }
+
+    /// The defaults overlaid with the file at `path`.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_owned(),
+            source,
+        })?;
+        Self::from_overrides(&path.display().to_string(), &text)
+    }
+
+    /// The defaults overlaid with `text` (TOML) from `origin`.
+    pub fn from_overrides(origin: &str, text: &str) -> Result<Self, ConfigError> {
+        let mut table = parse("embedded defaults", DEFAULT_TOML)?;
+        merge(&mut table, parse(origin, text)?);
+        let cfg: Config = toml::Value::Table(table)
+            .try_into()
+            .map_err(|e: toml::de::Error| ConfigError::Parse {
+                origin: origin.to_owned(),
+                message: e.message().to_owned(),
+            })?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// Checks every value's range.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        let r = &self.robot;
+        range("robot.radius_m", r.radius_m, 0.05, 2.0)?;
+        range("robot.max_speed_mps", r.max_speed_mps, 0.0, 3.0)?;
+        range("robot.max_accel_mps2", r.max_accel_mps2, 0.01, 20.0)?;
+        range("robot.stop_within_s", r.stop_within_s, 0.01, 2.0)?;
+        range("robot.person_margin_m", r.person_margin_m, 0.0, 2.0)?;
+        let b = &self.base;
+        range("base.wheel_radius_m", b.wheel_radius_m, 0.005, 0.5)?;
+        range("base.half_wheelbase_m", b.half_wheelbase_m, 0.01, 2.0)?;
+        range("base.half_track_m", b.half_track_m, 0.01, 2.0)?;
+        range("base.max_wheel_radps", b.max_wheel_radps, 0.1, 500.0)?;
+        let q = &self.rates;
+        range("rates.actuation_hz", q.actuation_hz, 1.0, 1000.0)?;
+        range("rates.decision_dt_s", q.decision_dt_s, 0.01, 2.0)?;
+        range("rates.scan_hz", q.scan_hz, 1.0, 50.0)?;
+        let m = &self.modes;
+        crate::mode::initial_mode(&m.initial)?;
+        range("modes.long_range_ahead_m", m.long_range_ahead_m, 0.5, 50.0)?;
+        range("modes.manual_timeout_s", m.manual_timeout_s, 0.01, 10.0)?;
+        let s = &self.supervisor;
+        range(
+            "supervisor.stale_scan_periods",
+            s.stale_scan_periods,
+            1.0,
+            100.0,
+        )?;
+        range(
+            "supervisor.stale_predictions_s",
+            s.stale_predictions_s,
+            0.01,
+            10.0,
+        )?;
+        range(
+            "supervisor.stale_decision_s",
+            s.stale_decision_s,
+            0.01,
+            10.0,
+        )?;
+        range("supervisor.motor_timeout_s", s.motor_timeout_s, 0.01, 10.0)?;
+        range("supervisor.dead_node_s", s.dead_node_s, 0.05, 60.0)?;
+        range(
+            "recorder.max_file_mb",
+            self.recorder.max_file_mb as f64,
+            1.0,
+            1e6,
+        )?;
+        self.actuator().validate().map_err(|e| ConfigError::Range {
+            field: "base".into(),
+            value: String::new(),
+            expected: e.to_string(),
+        })?;
+        Ok(())
+    }
+
+    /// Actuation period.
+    pub fn actuation_period_s(&self) -> f64 {
+        1.0 / self.rates.actuation_hz
+    }
+
+    /// The actuator stage's settings: the speed limit, and as its per-axis change limit the braking
+    /// step that reaches zero from full speed within `stop_within_s` (the comfort acceleration is
+    /// applied before it, see `nodes::actuation`).
+    pub fn actuator(&self) -> ActuatorConfig {
+        let periods = (self.robot.stop_within_s / self.actuation_period_s())
+            .floor()
+            .max(1.0);
+        ActuatorConfig {
+            max_speed_mps: self.robot.max_speed_mps,
+            max_delta_mps: self.robot.max_speed_mps / periods,
+            wheel_radius_m: self.base.wheel_radius_m,
+            half_wheelbase_m: self.base.half_wheelbase_m,
+            half_track_m: self.base.half_track_m,
+            max_wheel_radps: self.base.max_wheel_radps,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shipped_file_is_the_embedded_default_and_is_valid() {
+        let cfg = Config::embedded().unwrap();
+        let file = Config::load(Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../config/sonicd.toml"
+        )))
+        .unwrap();
+        assert_eq!(cfg, file);
+        assert_eq!(cfg.robot.max_speed_mps, 0.7);
+    }
+
+    #[test]
+    fn overrides_keep_the_other_defaults() {
+        let cfg = Config::from_overrides("t", "[robot]\nmax_speed_mps = 0.5\n").unwrap();
+        assert_eq!(cfg.robot.max_speed_mps, 0.5);
+        assert_eq!(cfg.robot.radius_m, 0.3);
+        assert_eq!(cfg.rates.actuation_hz, 50.0);
+    }
+
+    #[test]
+    fn bad_values_name_their_field() {
+        let cases = [
+            ("[robot]\nmax_speed_mps = -1.0\n", "robot.max_speed_mps"),
+            ("[rates]\nactuation_hz = nan\n", "rates.actuation_hz"),
+            ("[robot]\nwarp = 9\n", "warp"),
+            ("[modes]\ninitial = \"dance\"\n", "modes.initial"),
+            ("[robot]\nradius_m = \"big\"\n", "radius_m"),
+            ("not toml at all [", "t"),
+        ];
+        for (text, field) in cases {
+            let e = Config::from_overrides("t", text).unwrap_err().to_string();
+            assert!(e.contains(field), "{text:?}: {e}");
+        }
+    }
+
+    #[test]
+    fn a_stop_reaches_zero_within_the_configured_time() {
+        let cfg = Config::embedded().unwrap();
+        let a = cfg.actuator();
+        let periods = (cfg.robot.max_speed_mps / a.max_delta_mps).ceil();
+        assert!(periods * cfg.actuation_period_s() <= cfg.robot.stop_within_s + 1e-9);
+    }
+}

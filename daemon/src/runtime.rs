@@ -1,0 +1,513 @@
+//! The nodes in time: each runs its core on a WaitSet over its input topics, as a thread of one
+//! `sonicd` process or as a process of its own (`sonicd node NAME`), over the same iceoryx2
+//! services. Under `--sim` the simulator is the clock (topic `sonic/clock`); on the robot the
+//! nodes use the monotonic clock.
+
+use std::fmt::Debug;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use iceoryx2::prelude::*;
+use iceoryx2::waitset::WaitSetRunResult;
+use sonic_ipc::services::*;
+use sonic_ipc::{self as ipc, Health, NodeId, StageLatency, Svc};
+
+use crate::config::Config;
+use crate::nodes::{
+    ActuationCore, DecisionCore, PerceptionCore, Planner, PredictionCore, SupervisorCore,
+};
+
+/// Nanoseconds on the monotonic clock (shared by every process on the machine).
+pub fn monotonic_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid, writable timespec; CLOCK_MONOTONIC always exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_MONOTONIC, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// What every node needs.
+#[derive(Clone)]
+pub struct Ctx {
+    /// The configuration.
+    pub cfg: Config,
+    /// iceoryx2 config file, when not the default search.
+    pub ipc_config: Option<PathBuf>,
+    /// Lockstep with the simulator's clock instead of the monotonic clock.
+    pub sim: bool,
+    /// Set to stop every node.
+    pub stop: Arc<AtomicBool>,
+}
+
+impl Ctx {
+    fn node(&self, id: NodeId) -> anyhow::Result<Node<Svc>> {
+        Ok(ipc::node(
+            &format!("sonicd-{}", id.name()),
+            self.ipc_config.as_deref(),
+        )?)
+    }
+
+    fn stopped(&self) -> bool {
+        self.stop.load(Ordering::Relaxed)
+    }
+}
+
+trait Waitable: SynchronousMultiplexing + Debug {}
+impl<T: SynchronousMultiplexing + Debug> Waitable for T {}
+
+/// Runs `wake` whenever one of `triggers` has data, and at least every `period` (when given) or
+/// every 100 ms, until the context stops or the process gets SIGINT/SIGTERM. `wake` receives
+/// whether the period elapsed.
+fn serve(
+    ctx: &Ctx,
+    triggers: &[&dyn Waitable],
+    period: Option<Duration>,
+    mut wake: impl FnMut(bool) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    let ws = WaitSetBuilder::new()
+        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .create::<Svc>()
+        .map_err(|e| anyhow::anyhow!("creating a WaitSet: {e:?}"))?;
+    let mut guards = Vec::with_capacity(triggers.len());
+    for t in triggers {
+        guards.push(
+            ws.attach_notification(*t)
+                .map_err(|e| anyhow::anyhow!("attaching {t:?}: {e:?}"))?,
+        );
+    }
+    let idle = Duration::from_millis(100);
+    let mut next = period.map(|p| Instant::now() + p);
+    while !ctx.stopped() {
+        let timeout = next.map_or(idle, |n| {
+            n.saturating_duration_since(Instant::now()).min(idle)
+        });
+        match ws.wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout) {
+            Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => {
+                ctx.stop.store(true, Ordering::Relaxed);
+                break;
+            }
+            Ok(_) => {}
+            Err(e) => anyhow::bail!("waiting: {e:?}"),
+        }
+        let ticked = match (next, period) {
+            (Some(n), Some(p)) if Instant::now() >= n => {
+                // Keep the phase; skip missed ticks rather than bursting to catch up.
+                let mut n = n + p;
+                while n <= Instant::now() {
+                    n += p;
+                }
+                next = Some(n);
+                true
+            }
+            _ => false,
+        };
+        wake(ticked)?;
+    }
+    Ok(())
+}
+
+/// Step latencies over a sliding window (fixed capacity: no allocation per tick).
+pub struct LatencyWindow {
+    name: [u8; 16],
+    samples: [f32; 512],
+    len: usize,
+    head: usize,
+    overruns: u32,
+    deadline_us: f32,
+    last_report: Instant,
+}
+
+impl LatencyWindow {
+    /// A window for the stage `name`, counting steps longer than `deadline` as overruns.
+    pub fn new(name: &str, deadline: Duration) -> Self {
+        let mut n = [0u8; 16];
+        for (d, s) in n.iter_mut().zip(name.bytes()) {
+            *d = s;
+        }
+        Self {
+            name: n,
+            samples: [0.0; 512],
+            len: 0,
+            head: 0,
+            overruns: 0,
+            deadline_us: deadline.as_secs_f32() * 1e6,
+            last_report: Instant::now(),
+        }
+    }
+
+    /// Records one step that started at `start`.
+    pub fn record(&mut self, start: Instant) {
+        let us = start.elapsed().as_secs_f32() * 1e6;
+        if us > self.deadline_us {
+            self.overruns += 1;
+            tracing::warn!(stage = %String::from_utf8_lossy(&self.name).trim_end_matches('\0'), us, "deadline overrun");
+        }
+        self.samples[self.head] = us;
+        self.head = (self.head + 1) % self.samples.len();
+        self.len = (self.len + 1).min(self.samples.len());
+    }
+
+    /// p50, p99 and max of the window.
+    pub fn summary(&self) -> StageLatency {
+        let mut sorted = self.samples;
+        let s = &mut sorted[..self.len];
+        s.sort_unstable_by(f32::total_cmp);
+        let pick = |q: f64| {
+            s.get(((s.len() as f64 - 1.0) * q).round() as usize)
+                .copied()
+                .unwrap_or(0.0)
+        };
+        StageLatency {
+            name: self.name,
+            p50_us: pick(0.5),
+            p99_us: pick(0.99),
+            max_us: s.last().copied().unwrap_or(0.0),
+            count: self.len as u32,
+            overruns: self.overruns,
+        }
+    }
+
+    /// A health report once a second (None in between).
+    fn report(&mut self, node: NodeId, now_ns: u64) -> Option<Health> {
+        if self.last_report.elapsed() < Duration::from_secs(1) {
+            return None;
+        }
+        self.last_report = Instant::now();
+        let mut h = Health {
+            node: node as u32,
+            stage_count: 1,
+            ..Health::default()
+        };
+        h.header.stamp_ns = now_ns;
+        h.stages[0] = self.summary();
+        Some(h)
+    }
+}
+
+/// Once a second: the node's latency report, which doubles as its heartbeat.
+fn heartbeat(
+    health: &ipc::Outbox<Health>,
+    lat: &mut LatencyWindow,
+    id: NodeId,
+) -> anyhow::Result<()> {
+    if let Some(h) = lat.report(id, monotonic_ns()) {
+        health.publish(&h)?;
+    }
+    Ok(())
+}
+
+/// Tells the others (and the simulator, which waits for everybody) that `id` is up.
+fn announce(health: &ipc::Outbox<Health>, id: NodeId) -> anyhow::Result<()> {
+    let mut h = Health {
+        node: id as u32,
+        ..Health::default()
+    };
+    h.header.stamp_ns = monotonic_ns();
+    health.publish(&h)?;
+    tracing::info!(node = id.name(), "ready");
+    Ok(())
+}
+
+/// The perception node: scans (with the latest odometry) to detections and tracks.
+pub fn perception(ctx: &Ctx) -> anyhow::Result<()> {
+    let node = ctx.node(NodeId::Perception)?;
+    let (scans, odoms) = (SCAN.inbox(&node)?, ODOM.inbox(&node)?);
+    let (dets_out, tracks_out, health) = (
+        DETECTIONS.outbox(&node)?,
+        TRACKS.outbox(&node)?,
+        HEALTH.outbox(&node)?,
+    );
+    let mut core = PerceptionCore::new(&ctx.cfg.perception)?;
+    let mut odom = ipc::Odometry::default();
+    let (mut dets, mut tracks) = (
+        Box::<ipc::Detections>::default(),
+        Box::<ipc::Tracks>::default(),
+    );
+    let mut lat = LatencyWindow::new("perception", Duration::from_millis(50));
+    announce(&health, NodeId::Perception)?;
+    serve(ctx, &[&scans], None, |_| {
+        let mut result = Ok(());
+        scans.drain(|scan| {
+            if let Some(o) = odoms.latest().ok().flatten() {
+                odom = o;
+            }
+            let start = Instant::now();
+            core.step(scan, &odom, &mut dets, &mut tracks);
+            lat.record(start);
+            result = dets_out
+                .publish(&dets)
+                .and_then(|()| tracks_out.publish(&tracks));
+        })?;
+        result?;
+        heartbeat(&health, &mut lat, NodeId::Perception)
+    })
+}
+
+/// The prediction node: tracks to predictions with DtACI radii.
+pub fn prediction(ctx: &Ctx) -> anyhow::Result<()> {
+    let node = ctx.node(NodeId::Prediction)?;
+    let tracks = TRACKS.inbox(&node)?;
+    let (out, health) = (PREDICTIONS.outbox(&node)?, HEALTH.outbox(&node)?);
+    let mut core = PredictionCore::new(&ctx.cfg.perception)?;
+    let mut preds = Box::<ipc::Predictions>::default();
+    let mut lat = LatencyWindow::new("prediction", Duration::from_millis(20));
+    announce(&health, NodeId::Prediction)?;
+    serve(ctx, &[&tracks], None, |_| {
+        let mut result = Ok(());
+        tracks.drain(|t| {
+            let start = Instant::now();
+            core.step(t, &mut preds);
+            lat.record(start);
+            result = out.publish(&preds);
+        })?;
+        result?;
+        heartbeat(&health, &mut lat, NodeId::Prediction)
+    })
+}
+
+/// Loads the configured planner: the ONNX policy (its dt wins) or ORCA.
+pub fn planner(cfg: &Config) -> anyhow::Result<(Planner, f64)> {
+    if cfg.policy.model.is_empty() {
+        return Ok((Planner::Orca(Default::default()), cfg.rates.decision_dt_s));
+    }
+    let path = PathBuf::from(&cfg.policy.model);
+    let policy = sonic_models::policy::OnnxPolicy::load(&path)
+        .with_context(|| format!("policy.model = {}", path.display()))?;
+    let dt = policy.metadata().dt_s;
+    Ok((Planner::Onnx(Box::new(policy)), dt))
+}
+
+/// The decision node: observation and policy at the policy's dt on the newest predictions (under
+/// `--sim`, on every prediction: the simulated scans come exactly once per dt).
+pub fn decision(ctx: &Ctx) -> anyhow::Result<()> {
+    let node = ctx.node(NodeId::Decision)?;
+    let (preds_in, odoms, commands) = (
+        PREDICTIONS.inbox(&node)?,
+        ODOM.inbox(&node)?,
+        COMMAND.inbox(&node)?,
+    );
+    let (out, health) = (DECISION.outbox(&node)?, HEALTH.outbox(&node)?);
+    let (planner, dt) = planner(&ctx.cfg)?;
+    let mut core = DecisionCore::new(&ctx.cfg, planner, dt)?;
+    let mut odom = ipc::Odometry::default();
+    let mut latest: Option<Box<ipc::Predictions>> = None;
+    let mut lat = LatencyWindow::new("decision", Duration::from_secs_f64(dt / 2.0));
+    let period = (!ctx.sim).then(|| Duration::from_secs_f64(dt));
+    announce(&health, NodeId::Decision)?;
+    serve(ctx, &[&preds_in, &commands], period, |ticked| {
+        if let Some(o) = odoms.latest()? {
+            odom = o;
+        }
+        commands.drain(|c| core.command(c, &odom))?;
+        let mut result = Ok(());
+        preds_in.drain(|p| {
+            if ctx.sim {
+                let start = Instant::now();
+                let d = core.step(p.header.stamp_ns, p, &odom);
+                lat.record(start);
+                result = out.publish(&d);
+            } else {
+                *latest.get_or_insert_with(Default::default).as_mut() = *p;
+            }
+        })?;
+        result?;
+        if let (true, Some(p)) = (ticked, latest.as_deref()) {
+            let start = Instant::now();
+            let d = core.step(monotonic_ns(), p, &odom);
+            lat.record(start);
+            out.publish(&d)?;
+        }
+        if let Some(mut h) = lat.report(NodeId::Decision, monotonic_ns()) {
+            h.mode = core.modes.mode() as u32;
+            health.publish(&h)?;
+        }
+        Ok(())
+    })
+}
+
+/// The supervisor node: once per control period (a tick of the simulated clock, or its own timer),
+/// the fault verdict for the actuation node.
+pub fn supervisor(ctx: &Ctx) -> anyhow::Result<()> {
+    let node = ctx.node(NodeId::Supervisor)?;
+    let (scans, odoms, tracks, preds, decisions, commands, clock) = (
+        SCAN.inbox(&node)?,
+        ODOM.inbox(&node)?,
+        TRACKS.inbox(&node)?,
+        PREDICTIONS.inbox(&node)?,
+        DECISION.inbox(&node)?,
+        COMMAND.inbox(&node)?,
+        CLOCK.inbox(&node)?,
+    );
+    let out = HEALTH.outbox(&node)?;
+    let mut core = SupervisorCore::new(&ctx.cfg);
+    let mut lat = LatencyWindow::new(
+        "supervisor",
+        Duration::from_secs_f64(ctx.cfg.actuation_period_s() / 2.0),
+    );
+    let mut seq = 0u64;
+    let mut last_faults = 0u32;
+    let mut mode = 0u32;
+    let mut people = 0u32;
+    let mut verdict = |now_ns: u64,
+                       header: ipc::Header,
+                       core: &SupervisorCore,
+                       mode: u32,
+                       people: u32|
+     -> Health {
+        let faults = core.faults(now_ns);
+        if faults != last_faults {
+            let names: Vec<&str> = ipc::Fault::in_bits(faults).map(ipc::Fault::name).collect();
+            tracing::warn!(faults = ?names, "supervisor faults changed");
+            last_faults = faults;
+        }
+        seq += 1;
+        Health {
+            header: ipc::Header {
+                seq,
+                stamp_ns: now_ns,
+                ..header
+            },
+            node: NodeId::Supervisor as u32,
+            mode,
+            faults,
+            people,
+            ..Health::default()
+        }
+    };
+    let period = (!ctx.sim).then(|| Duration::from_secs_f64(ctx.cfg.actuation_period_s()));
+    let triggers: [&dyn Waitable; 7] = [
+        &scans, &odoms, &tracks, &preds, &decisions, &commands, &clock,
+    ];
+    announce(&out, NodeId::Supervisor)?;
+    serve(ctx, &triggers, period, |ticked| {
+        scans.drain(|s| core.on_scan(s))?;
+        odoms.drain(|o| core.on_odom(o))?;
+        tracks.drain(|t| {
+            core.on_tracks(t);
+            people = t.items[..(t.count as usize).min(ipc::MAX_PEOPLE)]
+                .iter()
+                .filter(|t| t.reported != 0)
+                .count() as u32;
+        })?;
+        preds.drain(|p| core.on_predictions(p))?;
+        decisions.drain(|d| {
+            core.on_decision(d);
+            mode = d.mode;
+        })?;
+        commands.drain(|c| core.on_command(c))?;
+        let mut result = Ok(());
+        clock.drain(|tick| {
+            let start = Instant::now();
+            let v = verdict(tick.stamp_ns, *tick, &core, mode, people);
+            lat.record(start);
+            result = out.publish(&v);
+        })?;
+        result?;
+        if ticked {
+            let now = monotonic_ns();
+            let start = Instant::now();
+            let v = verdict(
+                now,
+                ipc::Header {
+                    stamp_ns: now,
+                    source_stamp_ns: now,
+                    ..Default::default()
+                },
+                &core,
+                mode,
+                people,
+            );
+            lat.record(start);
+            out.publish(&v)?;
+        }
+        heartbeat(&out, &mut lat, NodeId::Supervisor)
+    })
+}
+
+/// Where the actuation node's wheel commands go besides the `sonic/wheels` topic.
+pub trait WheelSink: Send {
+    /// Sends one command to the base.
+    fn send(&mut self, cmd: &ipc::WheelCommand) -> anyhow::Result<()>;
+}
+
+/// Under `--sim` the simulator reads `sonic/wheels` itself.
+pub struct TopicOnly;
+
+impl WheelSink for TopicOnly {
+    fn send(&mut self, _: &ipc::WheelCommand) -> anyhow::Result<()> {
+        Ok(())
+    }
+}
+
+/// The actuation node: one control step per supervisor verdict. Without a verdict for
+/// `dead_node_s` it stops the wheels on its own (the supervisor is dead).
+pub fn actuation(ctx: &Ctx, sink: &mut dyn WheelSink) -> anyhow::Result<()> {
+    let node = ctx.node(NodeId::Actuation)?;
+    let (verdicts, decisions, odoms) = (
+        HEALTH.inbox(&node)?,
+        DECISION.inbox(&node)?,
+        ODOM.inbox(&node)?,
+    );
+    let (out, health) = (WHEELS.outbox(&node)?, HEALTH.outbox(&node)?);
+    let mut core = ActuationCore::new(&ctx.cfg)?;
+    let mut decision = ipc::Decision::default();
+    let mut odom = ipc::Odometry::default();
+    let dead = Duration::from_secs_f64(ctx.cfg.supervisor.dead_node_s);
+    let mut last_verdict = Instant::now();
+    let mut lat = LatencyWindow::new(
+        "actuation",
+        Duration::from_secs_f64(ctx.cfg.actuation_period_s() / 2.0),
+    );
+    let period = (!ctx.sim).then(|| Duration::from_secs_f64(ctx.cfg.actuation_period_s()));
+    let mut step = |now_ns: u64,
+                    faults: u32,
+                    decision: &ipc::Decision,
+                    odom: &ipc::Odometry,
+                    lat: &mut LatencyWindow|
+     -> anyhow::Result<()> {
+        let start = Instant::now();
+        let cmd = core.tick(now_ns, decision, faults, odom);
+        lat.record(start);
+        sink.send(&cmd)?;
+        out.publish(&cmd)?;
+        Ok(())
+    };
+    announce(&health, NodeId::Actuation)?;
+    serve(ctx, &[&verdicts], period, |ticked| {
+        if let Some(d) = decisions.latest()? {
+            decision = d;
+        }
+        if let Some(o) = odoms.latest()? {
+            odom = o;
+        }
+        let mut verdict = None;
+        verdicts.drain(|h| {
+            // seq 0 is the supervisor's start-up announcement, not a verdict.
+            if h.node == NodeId::Supervisor as u32 && h.header.seq > 0 {
+                verdict = Some(*h);
+            }
+        })?;
+        match verdict {
+            Some(v) => {
+                last_verdict = Instant::now();
+                step(v.header.stamp_ns, v.faults, &decision, &odom, &mut lat)?;
+            }
+            None if ticked && last_verdict.elapsed() > dead => {
+                step(
+                    monotonic_ns(),
+                    ipc::Fault::DeadNode as u32,
+                    &decision,
+                    &odom,
+                    &mut lat,
+                )?;
+            }
+            None => {}
+        }
+        heartbeat(&health, &mut lat, NodeId::Actuation)
+    })
+}
