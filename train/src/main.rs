@@ -1,6 +1,7 @@
 //! `sonic-train`: trains a SoNIC policy with PPO-Lagrangian, resumes runs, exports ONNX and
 //! measures training throughput.
 
+use std::io::IsTerminal;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -49,13 +50,13 @@ enum Command {
         /// Seed.
         #[arg(long)]
         seed: Option<u64>,
-        /// Continue from OUT/checkpoint.json if it exists (`--steps` may extend the run).
+        /// Continue from OUT/checkpoint.toml if it exists (`--steps` may extend the run).
         #[arg(long)]
         resume: bool,
     },
     /// Export the policy of a checkpoint directory to ONNX.
     Export {
-        /// Run directory with checkpoint.json.
+        /// Run directory with checkpoint.toml.
         #[arg(long)]
         checkpoint: PathBuf,
         /// The ONNX file to write.
@@ -95,7 +96,9 @@ fn main() -> anyhow::Result<()> {
             seed,
             resume,
         } => {
-            let mut trainer = if resume && out.join("checkpoint.json").exists() {
+            let saved = out.join(sonic_train::trainer::CHECKPOINT_FILE).exists()
+                || out.join("checkpoint.json").exists();
+            let mut trainer = if resume && saved {
                 let mut t = Trainer::resume(&out)
                     .with_context(|| format!("resuming from {}", out.display()))?;
                 if let Some(s) = steps {
@@ -193,6 +196,21 @@ fn train(trainer: &mut Trainer, out: &Path) -> anyhow::Result<()> {
         ));
         if row.update % cfg.checkpoint_every == 0 || row.update == total {
             checkpoint(trainer, out)?;
+            if !std::io::stderr().is_terminal() {
+                // The bar is hidden without a terminal (nohup): log the checkpoint instead.
+                eprintln!(
+                    "update {} steps {} wall {:.0} s | R {:.2} C {:.3} lam {:.3} SR {:.2} CR {:.2} | {:.0} steps/s",
+                    row.update,
+                    row.steps,
+                    row.wall_s,
+                    row.reward,
+                    row.cost,
+                    row.lambda,
+                    row.sr,
+                    row.cr,
+                    row.steps_per_s
+                );
+            }
         }
     }
     bar.finish();

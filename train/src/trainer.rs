@@ -194,6 +194,12 @@ pub struct CurveRow {
     pub act_s: f64,
     /// Seconds of learning (GAE and PPO epochs).
     pub learn_s: f64,
+    /// Mean [policy, value, cost value] loss of the first PPO epoch of this update.
+    #[serde(default)]
+    pub first_epoch: [f64; 3],
+    /// The same for the last epoch: on the same data, each should be below the first.
+    #[serde(default)]
+    pub last_epoch: [f64; 3],
 }
 
 /// Checkpoint metadata (the weights are in a binary file beside it).
@@ -250,6 +256,9 @@ pub struct Trainer {
     started: Instant,
     wall_offset_s: f64,
 }
+
+/// The checkpoint's metadata file in a run directory (the weights are in `weights.bin`).
+pub const CHECKPOINT_FILE: &str = "checkpoint.toml";
 
 /// Episodes kept for the statistics (the reference logs the last 100 rewards).
 const STATS_WINDOW: usize = 100;
@@ -455,17 +464,19 @@ impl Trainer {
             .zip(&adv_c)
             .map(|(&r, &c)| ppo::combined_advantage(r, c, lambda))
             .collect();
-        let losses = self.ppo_epochs(&rollout, &adv, &ret_r, &ret_c)?;
+        let (losses, first_epoch, last_epoch) = self.ppo_epochs(&rollout, &adv, &ret_r, &ret_c)?;
         let learn_s = t_learn.elapsed().as_secs_f64();
         self.update += 1;
         self.steps += n as u64;
-        let row = self.curve_row(
+        let mut row = self.curve_row(
             losses,
             n as f64 / t_start.elapsed().as_secs_f64(),
             sim_s,
             act_s,
             learn_s,
         );
+        row.first_epoch = first_epoch;
+        row.last_epoch = last_epoch;
         self.curves.push(row.clone());
         Ok(row)
     }
@@ -503,6 +514,8 @@ impl Trainer {
             sim_s,
             act_s,
             learn_s,
+            first_epoch: [0.0; 3],
+            last_epoch: [0.0; 3],
         }
     }
 
@@ -619,14 +632,14 @@ impl Trainer {
     }
 
     /// The PPO epochs (F.2 step 5). Returns mean [policy loss, value loss, cost value loss,
-    /// grad norm, approx KL].
+    /// grad norm, approx KL], and the first and last epochs' mean [policy, value, cost value] loss.
     fn ppo_epochs(
         &mut self,
         ro: &Rollout,
         adv: &[f64],
         ret_r: &[f64],
         ret_c: &[f64],
-    ) -> Result<[f64; 5], TrainError> {
+    ) -> Result<([f64; 5], [f64; 3], [f64; 3]), TrainError> {
         let p = self.cfg.ppo.clone();
         let net_cfg = self.cfg.net;
         let e = p.num_envs;
@@ -638,7 +651,9 @@ impl Trainer {
         let mut order: Vec<usize> = (0..e).collect();
         let dev = self.device.clone();
         let std = p.action_std as f32;
+        let mut epoch_means = Vec::with_capacity(p.epochs);
         for _ in 0..p.epochs {
+            let mut epoch = [0.0f64; 3];
             order.shuffle(&mut self.rng);
             for mb in order.chunks(per) {
                 let b = mb.len();
@@ -718,18 +733,24 @@ impl Trainer {
                 self.cost_adam.step(&mut self.cost_params, &g_cost);
                 self.ac = net::load(self.ac.clone(), &self.ac_params);
                 self.cost = net::load(self.cost.clone(), &self.cost_params);
-                sums[0] += scalar(policy_loss);
-                sums[1] += scalar(value_loss);
-                sums[2] += scalar(cost_loss);
+                let l = [scalar(policy_loss), scalar(value_loss), scalar(cost_loss)];
+                for k in 0..3 {
+                    sums[k] += l[k];
+                    epoch[k] += l[k] / p.minibatches as f64;
+                }
                 sums[3] += norm;
                 sums[4] += kl;
                 count += 1.0;
             }
+            epoch_means.push(epoch);
         }
-        Ok(sums.map(|s| s / count.max(1.0)))
+        let first = epoch_means.first().copied().unwrap_or_default();
+        let last = epoch_means.last().copied().unwrap_or_default();
+        Ok((sums.map(|s| s / count.max(1.0)), first, last))
     }
 
-    /// Writes a checkpoint into `dir` (`checkpoint.json` + `weights.bin`, replaced atomically).
+    /// Writes a checkpoint into `dir` (`checkpoint.toml` + `weights.bin`, replaced atomically).
+    /// TOML, because its float parsing is exact: a resumed run must get every bit back.
     pub fn save(&self, dir: &Path) -> Result<(), TrainError> {
         std::fs::create_dir_all(dir).map_err(|e| ckpt_err(dir, e))?;
         let tensors: Vec<&Vec<f32>> = self
@@ -769,20 +790,28 @@ impl Trainer {
             }
         }
         let w = dir.join("weights.bin");
-        let m = dir.join("checkpoint.json");
-        let json = serde_json::to_vec(&meta).map_err(|e| ckpt_err(&m, e))?;
+        let m = dir.join(CHECKPOINT_FILE);
+        let text = toml::to_string(&meta).map_err(|e| ckpt_err(&m, e))?;
         write_atomic(&w, &bytes)?;
-        write_atomic(&m, &json)?;
+        write_atomic(&m, text.as_bytes())?;
         Ok(())
     }
 
     /// Resumes the run saved in `dir`: the networks, optimisers, lambda, RNGs, statistics and every
     /// env's episode (replayed from its seed and actions) are as they were.
     pub fn resume(dir: &Path) -> Result<Self, TrainError> {
-        let m = dir.join("checkpoint.json");
+        let m = dir.join(CHECKPOINT_FILE);
         let w = dir.join("weights.bin");
-        let json = std::fs::read(&m).map_err(|e| ckpt_err(&m, e))?;
-        let meta: CheckpointMeta = serde_json::from_slice(&json).map_err(|e| ckpt_err(&m, e))?;
+        let legacy = dir.join("checkpoint.json");
+        let meta: CheckpointMeta = if !m.exists() && legacy.exists() {
+            // Early runs wrote JSON; its float parsing may be off by an ulp, so such a resume
+            // continues the run but is not bit-exact.
+            let text = std::fs::read(&legacy).map_err(|e| ckpt_err(&legacy, e))?;
+            serde_json::from_slice(&text).map_err(|e| ckpt_err(&legacy, e))?
+        } else {
+            let text = std::fs::read_to_string(&m).map_err(|e| ckpt_err(&m, e))?;
+            toml::from_str(&text).map_err(|e| ckpt_err(&m, e))?
+        };
         let bytes = std::fs::read(&w).map_err(|e| ckpt_err(&w, e))?;
         let mut t = Self::new(&meta.config)?;
         let total: usize = meta.tensor_sizes.iter().sum();

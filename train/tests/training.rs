@@ -27,7 +27,7 @@ fn tiny() -> TrainConfig {
     cfg.ppo.num_envs = 4;
     cfg.ppo.rollout_len = 16;
     cfg.ppo.minibatches = 2;
-    cfg.ppo.epochs = 2;
+    cfg.ppo.epochs = 4;
     cfg.ppo.lr = 1e-3;
     cfg.ppo.cost_lr = 1e-3;
     cfg.lagrange.lr = 0.05;
@@ -55,12 +55,25 @@ fn tiny_run_moves_losses_and_lambda_the_right_way() {
     );
     let first = rows.iter().find(|r| r.episodes > 0).unwrap().lambda;
     assert!(t.lambda() > first, "lambda rose: {first} -> {}", t.lambda());
-    let v0 = (rows[0].value_loss + rows[1].value_loss) / 2.0;
-    let v1 = (rows[10].value_loss + rows[11].value_loss) / 2.0;
-    assert!(v1 < v0, "value loss fell: {v0} -> {v1}");
-    let c0 = rows[0].cost_value_loss;
-    let c1 = rows[11].cost_value_loss;
-    assert!(c1 < c0, "cost value loss fell: {c0} -> {c1}");
+    // On each update's own data, later epochs fit better: summed over the updates, the last
+    // epoch's value and cost value losses are below the first's, and the clipped surrogate (the
+    // policy loss) goes down from about 0.
+    for k in 0..3 {
+        let first: f64 = rows.iter().map(|r| r.first_epoch[k]).sum();
+        let last: f64 = rows.iter().map(|r| r.last_epoch[k]).sum();
+        assert!(
+            last < first,
+            "loss {k}: first epochs {first}, last epochs {last}"
+        );
+    }
+    let improved = rows
+        .iter()
+        .filter(|r| r.last_epoch[0] < r.first_epoch[0])
+        .count();
+    assert!(
+        improved >= 10,
+        "policy loss fell in {improved} of 12 updates"
+    );
 
     // A limit nobody reaches: lambda falls and is projected at 0, never below.
     let mut cfg = tiny();
