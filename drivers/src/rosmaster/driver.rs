@@ -307,6 +307,11 @@ fn io_err(during: &'static str, e: &io::Error) -> MotorError {
     }
 }
 
+fn write(port: &mut serialport::TTYPort, c: Command) -> Result<(), MotorError> {
+    port.write_all(&c.encode())
+        .map_err(|e| io_err("sending a command", &e))
+}
+
 fn session(
     config: &MotorConfig,
     shared: &Shared,
@@ -320,10 +325,6 @@ fn session(
             message: e.to_string(),
         })?;
     let _ = port.clear(ClearBuffer::All);
-    let mut write = |port: &mut serialport::TTYPort, c: Command| {
-        port.write_all(&c.encode())
-            .map_err(|e| io_err("sending a command", &e))
-    };
     if config.enable_reports {
         write(
             &mut port,

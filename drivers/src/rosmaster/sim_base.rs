@@ -152,7 +152,6 @@ fn run(config: SimBaseConfig, mut pty: PtyDevice, control: &Mutex<Control>, stop
     let mut report_kind = 0u8;
     let mut last = Instant::now();
     let mut ticks = [0.0f64; 4];
-    let mut twist = BodyTwist::default();
     let max_w = config.max_wheel_speed_radps;
     while !stop.load(Ordering::Relaxed) {
         match pty.port().read(&mut buf) {
@@ -207,10 +206,10 @@ fn run(config: SimBaseConfig, mut pty: PtyDevice, control: &Mutex<Control>, stop
         let now = Instant::now();
         let dt = now.duration_since(last).as_secs_f64();
         last = now;
-        {
+        let twist = {
             let mut c = lock(control);
             let st = &mut c.state;
-            twist = config.geometry.forward(st.wheel_radps);
+            let twist = config.geometry.forward(st.wheel_radps);
             let yaw_mid = st.yaw_rad + 0.5 * twist.wz_radps * dt;
             let (s, co) = yaw_mid.sin_cos();
             st.x_m += (co * twist.vx_mps - s * twist.vy_mps) * dt;
@@ -220,7 +219,8 @@ fn run(config: SimBaseConfig, mut pty: PtyDevice, control: &Mutex<Control>, stop
                 ticks[k] += st.wheel_radps[k] * dt / TAU * config.encoder_ticks_per_rev;
                 st.encoders[k] = ticks[k].round() as i32;
             }
-        }
+            twist
+        };
         if reports_on && now >= next_report {
             next_report = now + config.report_period;
             let st = lock(control).state.clone();
