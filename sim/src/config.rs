@@ -15,7 +15,11 @@ pub struct ConfigError {
 impl ConfigError {
     /// A new error for `field`.
     pub fn new(field: &str, value: impl std::fmt::Display, expected: impl Into<String>) -> Self {
-        Self { field: field.to_owned(), value: value.to_string(), expected: expected.into() }
+        Self {
+            field: field.to_owned(),
+            value: value.to_string(),
+            expected: expected.into(),
+        }
     }
 }
 
@@ -24,6 +28,10 @@ pub fn check_range(field: &str, value: f64, lo: f64, hi: f64) -> Result<(), Conf
     if value.is_finite() && value >= lo && value <= hi {
         Ok(())
     } else {
-        Err(ConfigError::new(field, value, format!("a finite number in [{lo}, {hi}]")))
+        Err(ConfigError::new(
+            field,
+            value,
+            format!("a finite number in [{lo}, {hi}]"),
+        ))
     }
 }
