@@ -216,12 +216,13 @@ impl Config {
     pub fn from_overrides(origin: &str, text: &str) -> Result<Self, ConfigError> {
         let mut table = parse("embedded defaults", DEFAULT_TOML)?;
         merge(&mut table, parse(origin, text)?);
-        let cfg: Config = toml::Value::Table(table)
-            .try_into()
-            .map_err(|e: toml::de::Error| ConfigError::Parse {
-                origin: origin.to_owned(),
-                message: e.message().to_owned(),
-            })?;
+        // Parsed from text, not from the table, so that a type error quotes the offending line.
+        let parse_err = |message: String| ConfigError::Parse {
+            origin: origin.to_owned(),
+            message,
+        };
+        let merged = toml::to_string(&table).map_err(|e| parse_err(e.to_string()))?;
+        let cfg: Config = toml::from_str(&merged).map_err(|e| parse_err(e.to_string()))?;
         cfg.validate()?;
         Ok(cfg)
     }

@@ -53,7 +53,7 @@ struct Args {
 
 #[derive(Subcommand, Debug)]
 enum Cmd {
-    /// Run one node (perception, prediction, decision, supervisor, actuation).
+    /// Run one node (lidar, perception, prediction, decision, supervisor, actuation).
     Node {
         /// Node name.
         name: String,
@@ -104,7 +104,7 @@ fn run(args: &Args) -> anyhow::Result<()> {
         Some(Cmd::CheckConfig) => check_config(&ctx),
         Some(Cmd::Node { name }) => run_node(&ctx, name),
         None if args.sim => run_sim(&ctx, args),
-        None => anyhow::bail!("running on the hardware is not wired up yet: use --sim"),
+        None => run_robot(&ctx),
     }
 }
 
@@ -126,17 +126,81 @@ const NODES: [&str; 5] = [
     "actuation",
 ];
 
+/// Every node as a thread, on the hardware; systemd hears READY once they are up and a watchdog
+/// ping while all of them run.
+fn run_robot(ctx: &Ctx) -> anyhow::Result<()> {
+    let threads = spawn_nodes(
+        ctx,
+        &[
+            "lidar",
+            "perception",
+            "prediction",
+            "decision",
+            "supervisor",
+            "actuation",
+        ],
+    )?;
+    let _ = sd_notify::notify(&[
+        sd_notify::NotifyState::Ready,
+        sd_notify::NotifyState::Status("running"),
+    ]);
+    while !ctx.stop.load(Ordering::Relaxed) && threads.iter().all(|t| !t.is_finished()) {
+        let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    }
+    let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
+    ctx.stop.store(true, Ordering::Relaxed);
+    join(threads)
+}
+
+type NodeThread = std::thread::JoinHandle<anyhow::Result<()>>;
+
+fn spawn_nodes(ctx: &Ctx, names: &[&'static str]) -> anyhow::Result<Vec<NodeThread>> {
+    names
+        .iter()
+        .map(|&name| {
+            let ctx = ctx.clone();
+            std::thread::Builder::new()
+                .name(name.into())
+                .spawn(move || {
+                    let r = run_node(&ctx, name);
+                    // One node down stops them all: the robot must not run on a partial pipeline.
+                    ctx.stop.store(true, Ordering::Relaxed);
+                    r
+                })
+                .map_err(anyhow::Error::from)
+        })
+        .collect()
+}
+
+fn join(threads: Vec<NodeThread>) -> anyhow::Result<()> {
+    let mut first_err = Ok(());
+    for t in threads {
+        let r = t
+            .join()
+            .map_err(|_| anyhow::anyhow!("a node thread panicked"))
+            .and_then(|r| r);
+        if first_err.is_ok() {
+            first_err = r;
+        }
+    }
+    first_err
+}
+
 fn run_node(ctx: &Ctx, name: &str) -> anyhow::Result<()> {
     match name {
         "perception" => runtime::perception(ctx),
         "prediction" => runtime::prediction(ctx),
         "decision" => runtime::decision(ctx),
         "supervisor" => runtime::supervisor(ctx),
-        "actuation" => runtime::actuation(ctx, &mut TopicOnly),
+        // Under --sim the simulator reads `sonic/wheels`; on the robot the board gets them.
+        "actuation" if ctx.sim => runtime::actuation(ctx, Some(&mut TopicOnly)),
+        "actuation" => runtime::actuation(ctx, None),
+        "lidar" if !ctx.sim => runtime::lidar(ctx),
         other => Err(sonicd::config::ConfigError::Range {
             field: "node".into(),
             value: other.into(),
-            expected: format!("one of {}", NODES.join(", ")),
+            expected: format!("lidar (not under --sim) or one of {}", NODES.join(", ")),
         }
         .into()),
     }
@@ -155,24 +219,10 @@ fn run_sim(ctx: &Ctx, args: &Args) -> anyhow::Result<()> {
         seed: args.seed,
         realtime: args.realtime,
     };
-    let threads: Vec<_> = if args.external_nodes {
+    let threads = if args.external_nodes {
         Vec::new()
     } else {
-        NODES
-            .iter()
-            .map(|name| {
-                let ctx = ctx.clone();
-                std::thread::Builder::new()
-                    .name((*name).into())
-                    .spawn(move || {
-                        let r = run_node(&ctx, name);
-                        if r.is_err() {
-                            ctx.stop.store(true, Ordering::Relaxed);
-                        }
-                        r
-                    })
-            })
-            .collect::<Result<_, _>>()?
+        spawn_nodes(ctx, &NODES)?
     };
     let started = std::time::Instant::now();
     let result = sim::run(
@@ -181,10 +231,7 @@ fn run_sim(ctx: &Ctx, args: &Args) -> anyhow::Result<()> {
         |e| tracing::info!(outcome = ?e.outcome, time_s = e.time_s, "episode"),
     );
     ctx.stop.store(true, Ordering::Relaxed);
-    for t in threads {
-        t.join()
-            .map_err(|_| anyhow::anyhow!("a node thread panicked"))??;
-    }
+    join(threads)?;
     let episodes = result?;
     let s = Summary::of(&episodes);
     let steps: u32 = episodes.iter().map(|e| e.steps).sum();

@@ -316,7 +316,10 @@ pub fn decision(ctx: &Ctx) -> anyhow::Result<()> {
             }
         })?;
         result?;
-        if let (true, Some(p)) = (ticked, latest.as_deref()) {
+        if ticked {
+            // Without predictions yet, decide on an empty crowd: the mode and goal still show, and
+            // the supervisor holds the robot for the stale predictions.
+            let p = latest.get_or_insert_with(Default::default);
             let start = Instant::now();
             let d = core.step(monotonic_ns(), p, &odom);
             lat.record(start);
@@ -430,7 +433,7 @@ pub fn supervisor(ctx: &Ctx) -> anyhow::Result<()> {
 }
 
 /// Where the actuation node's wheel commands go besides the `sonic/wheels` topic.
-pub trait WheelSink: Send {
+pub trait WheelSink {
     /// Sends one command to the base.
     fn send(&mut self, cmd: &ipc::WheelCommand) -> anyhow::Result<()>;
 }
@@ -446,8 +449,16 @@ impl WheelSink for TopicOnly {
 
 /// The actuation node: one control step per supervisor verdict. Without a verdict for
 /// `dead_node_s` it stops the wheels on its own (the supervisor is dead).
-pub fn actuation(ctx: &Ctx, sink: &mut dyn WheelSink) -> anyhow::Result<()> {
+pub fn actuation(ctx: &Ctx, sink: Option<&mut dyn WheelSink>) -> anyhow::Result<()> {
     let node = ctx.node(NodeId::Actuation)?;
+    let mut board;
+    let sink: &mut dyn WheelSink = match sink {
+        Some(s) => s,
+        None => {
+            board = Board::open(ctx, &node)?;
+            &mut board
+        }
+    };
     let (verdicts, decisions, odoms) = (
         HEALTH.inbox(&node)?,
         DECISION.inbox(&node)?,
@@ -510,4 +521,117 @@ pub fn actuation(ctx: &Ctx, sink: &mut dyn WheelSink) -> anyhow::Result<()> {
         }
         heartbeat(&health, &mut lat, NodeId::Actuation)
     })
+}
+
+/// The LiDAR node on the robot: revolutions from the RPLIDAR driver onto `sonic/scan`. The driver
+/// reconnects by itself; while it has nothing, no scan is published and the supervisor stops the
+/// robot for the stale scan.
+pub fn lidar(ctx: &Ctx) -> anyhow::Result<()> {
+    use sonic_drivers::rplidar::driver::{LidarConfig, LidarDriver};
+    let node = ctx.node(NodeId::Lidar)?;
+    let (out, health) = (SCAN.outbox(&node)?, HEALTH.outbox(&node)?);
+    let port = PathBuf::from(&ctx.cfg.devices.lidar);
+    let mut driver = LidarDriver::spawn(LidarConfig {
+        port: port.clone(),
+        ..LidarConfig::default()
+    })
+    .with_context(|| format!("devices.lidar = {}", port.display()))?;
+    announce(&health, NodeId::Lidar)?;
+    let mut scan = sonic_models::Scan::default();
+    let mut msg = Box::<ipc::Scan>::default();
+    let mut lat = LatencyWindow::new("lidar", Duration::from_millis(20));
+    while !ctx.stopped() {
+        match driver.next_scan(&mut scan, Duration::from_millis(100)) {
+            Ok(meta) => {
+                let start = Instant::now();
+                let stamp_ns = (scan.stamp_s * 1e9) as u64;
+                msg.header = ipc::Header {
+                    seq: meta.seq,
+                    stamp_ns,
+                    source_stamp_ns: stamp_ns,
+                    epoch: 0,
+                    reserved: 0,
+                };
+                msg.count = scan.points.len().min(ipc::MAX_SCAN_POINTS) as u32;
+                for (d, p) in msg.points.iter_mut().zip(&scan.points) {
+                    *d = ipc::ScanPoint {
+                        angle_rad: p.angle_rad,
+                        range_m: p.range_m,
+                        quality: u32::from(p.quality),
+                    };
+                }
+                out.publish(&msg)?;
+                lat.record(start);
+            }
+            Err(e) => tracing::debug!(error = %e, "no scan"),
+        }
+        heartbeat(&health, &mut lat, NodeId::Lidar)?;
+    }
+    Ok(())
+}
+
+/// The ROSMASTER board: wheel commands out (the driver sends zero itself when they stop coming),
+/// its odometry onto `sonic/odom`.
+pub struct Board {
+    driver: sonic_drivers::rosmaster::driver::MotorDriver,
+    odom: ipc::Outbox<ipc::Odometry>,
+    seq: u64,
+}
+
+impl Board {
+    /// Opens the board at the configured port.
+    pub fn open(ctx: &Ctx, node: &Node<Svc>) -> anyhow::Result<Self> {
+        use sonic_drivers::rosmaster::driver::{MotorConfig, MotorDriver};
+        let port = PathBuf::from(&ctx.cfg.devices.motor);
+        let cfg = MotorConfig {
+            port: port.clone(),
+            control_rate_hz: ctx.cfg.rates.actuation_hz,
+            max_wheel_speed_radps: ctx.cfg.base.max_wheel_radps,
+            ..MotorConfig::default()
+        };
+        let driver = MotorDriver::spawn(cfg)
+            .with_context(|| format!("devices.motor = {}", port.display()))?;
+        Ok(Self {
+            driver,
+            odom: ODOM.outbox(node)?,
+            seq: 0,
+        })
+    }
+}
+
+impl WheelSink for Board {
+    fn send(&mut self, cmd: &ipc::WheelCommand) -> anyhow::Result<()> {
+        // The actuation stage orders wheels FL, FR, RL, RR; the board's motors are M1 FL, M2 RL,
+        // M3 FR, M4 RR.
+        let [fl, fr, rl, rr] = cmd.wheels_rad_s;
+        self.driver
+            .set_wheels(sonic_drivers::rosmaster::driver::WheelCommand {
+                radps: [fl, rl, fr, rr],
+            });
+        let s = self.driver.state();
+        if s.connected && s.reports > 0 {
+            self.seq += 1;
+            let stamp_ns = (s.stamp_s * 1e9) as u64;
+            let (c, sn) = (s.yaw_rad.cos(), s.yaw_rad.sin());
+            self.odom.publish(&ipc::Odometry {
+                header: ipc::Header {
+                    seq: self.seq,
+                    stamp_ns,
+                    source_stamp_ns: stamp_ns,
+                    epoch: 0,
+                    reserved: 0,
+                },
+                pos_m: [s.x_m as f32, s.y_m as f32],
+                yaw_rad: s.yaw_rad as f32,
+                // Reports are in the base frame; odometry is published in the world frame.
+                vel_mps: [
+                    (c * s.vx_mps - sn * s.vy_mps) as f32,
+                    (sn * s.vx_mps + c * s.vy_mps) as f32,
+                ],
+                wheels_rad_s: [0.0; 4],
+                battery_v: s.battery_v as f32,
+            })?;
+        }
+        Ok(())
+    }
 }

@@ -32,8 +32,10 @@ enum Cmd {
     /// Drive to a goal (world frame, metres).
     Goal {
         /// x.
+        #[arg(allow_negative_numbers = true)]
         x: f32,
         /// y.
+        #[arg(allow_negative_numbers = true)]
         y: f32,
     },
     /// Switch mode: stop, long-range or manual.
@@ -44,8 +46,10 @@ enum Cmd {
     /// Teleop velocity in manual mode (world frame, m/s; valid for the dead-man timeout).
     Teleop {
         /// vx.
+        #[arg(allow_negative_numbers = true)]
         vx: f32,
         /// vy.
+        #[arg(allow_negative_numbers = true)]
         vy: f32,
     },
     /// Latch an emergency stop.
@@ -75,18 +79,16 @@ fn run(args: &Args) -> anyhow::Result<()> {
     let timeout = Duration::from_secs_f64(args.timeout_s);
     let (decisions, health) = (DECISION.inbox(&node)?, HEALTH.inbox(&node)?);
     let (decisions, health) = (&decisions, &health);
+    // The publisher lives until the daemon has shown the effect: its samples go with it.
+    let commands = COMMAND.outbox(&node)?;
     let send = |kind: CommandKind, xy: [f32; 2]| -> anyhow::Result<()> {
-        let out = COMMAND.outbox(&node)?;
         let mut cmd = Command {
             kind: kind as u32,
             xy,
             ..Command::default()
         };
         cmd.header.stamp_ns = sonicd::runtime::monotonic_ns();
-        out.publish(&cmd)?;
-        // Keep the publisher (and its sample) alive until the daemon has read it: wait for the
-        // effect below while `out` is still in scope.
-        std::thread::sleep(Duration::from_millis(1));
+        commands.publish(&cmd)?;
         Ok(())
     };
     let until = |what: &str,

@@ -107,9 +107,11 @@ fn policy_factory(name: &str) -> Result<PolicyFactory, ConfigError> {
         let path = PathBuf::from(path);
         sonic_sim::sonic_env::onnx_robot(&path)
             .map_err(|e| ConfigError::new("policy", name, format!("a loadable policy: {e}")))?;
-        return Ok(Box::new(move || match sonic_sim::sonic_env::onnx_robot(&path) {
-            Ok(p) => Box::new(p) as Box<dyn RobotPolicy>,
-            Err(_) => Box::new(sonic_sim::policy::StraightRobot),
+        return Ok(Box::new(move || {
+            match sonic_sim::sonic_env::onnx_robot(&path) {
+                Ok(p) => Box::new(p) as Box<dyn RobotPolicy>,
+                Err(_) => Box::new(sonic_sim::policy::StraightRobot),
+            }
         }));
     }
     baseline(name).ok_or_else(|| ConfigError::new("policy", name, "one of orca, sf, straight"))?;
