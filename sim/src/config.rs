@@ -35,3 +35,16 @@ pub fn check_range(field: &str, value: f64, lo: f64, hi: f64) -> Result<(), Conf
         ))
     }
 }
+
+/// Overlays `over` onto `base`, table by table: how a config file overrides the defaults it
+/// leaves out, however deep (a partial `[robot]` table keeps the base's other robot fields).
+pub fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (key, value) in over {
+        match (base.get_mut(&key), value) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(key, v);
+            }
+        }
+    }
+}

@@ -168,6 +168,42 @@ impl Default for LagrangeConfig {
     }
 }
 
+/// Guidance by an expert (our addition to the paper, off in its preset): at every state the
+/// policy visits, the expert's velocity labels it, and `coef x |mean - expert|^2` joins the PPO
+/// loss with a weight falling linearly to 0 at `decay_steps`. The rollouts stay on-policy, so PPO
+/// and the Lagrangian are unchanged (labels on visited states, as DAgger collects them); the
+/// expert only shortens the search that 2e7 steps do in the reference.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ImitationConfig {
+    /// Expert policy: `none` or `orca` (the ORCA robot on the true current crowd).
+    pub expert: String,
+    /// Initial weight of the imitation loss.
+    pub coef: f64,
+    /// Environment steps after which the weight is 0.
+    pub decay_steps: u64,
+}
+
+impl Default for ImitationConfig {
+    fn default() -> Self {
+        Self {
+            expert: "none".into(),
+            coef: 0.0,
+            decay_steps: 0,
+        }
+    }
+}
+
+impl ImitationConfig {
+    /// The weight of the imitation loss after `steps` environment steps (0 without an expert).
+    pub fn weight(&self, steps: u64) -> f64 {
+        if self.expert == "none" || steps >= self.decay_steps {
+            return 0.0;
+        }
+        self.coef * (1.0 - steps as f64 / self.decay_steps as f64)
+    }
+}
+
 /// A whole training run.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -188,6 +224,8 @@ pub struct TrainConfig {
     pub ppo: PpoConfig,
     /// Lagrange settings.
     pub lagrange: LagrangeConfig,
+    /// Expert guidance (not in the paper; `none` there).
+    pub imitation: ImitationConfig,
     /// Save a checkpoint every this many updates (F.1: 200).
     pub checkpoint_every: u64,
     /// The environment (world + perception). Training uses the training-phase danger test
@@ -196,8 +234,10 @@ pub struct TrainConfig {
 }
 
 impl Default for TrainConfig {
-    /// Tuned for 2 CPU cores (notes/train.md): the compact network, 16 envs x 64 steps, 4 epochs
-    /// of 4 mini-batches, lr 3e-4 (10x the paper's, which assumes 2e7 steps), std 0.5.
+    /// Tuned for 2 CPU cores (docs/training.md): the compact network, 64 envs x 64 steps (learning
+    /// is bound by the per-op cost of small batches: 64 envs give 2.4x the steps/s of 16), 4 epochs
+    /// of 4 mini-batches, lr 3e-4 (10x the paper's, which assumes 2e7 steps), std 0.5, and the
+    /// ORCA expert's guidance over the first 1e6 steps.
     fn default() -> Self {
         let mut env = SonicEnvConfig::default();
         env.world.ground_truth_futures = false;
@@ -209,7 +249,7 @@ impl Default for TrainConfig {
             total_steps: 2_000_000,
             penalty_coef: 1.0,
             ppo: PpoConfig {
-                num_envs: 16,
+                num_envs: 64,
                 rollout_len: 64,
                 epochs: 4,
                 minibatches: 4,
@@ -223,6 +263,11 @@ impl Default for TrainConfig {
             lagrange: LagrangeConfig {
                 lr: 1e-2,
                 ..LagrangeConfig::default()
+            },
+            imitation: ImitationConfig {
+                expert: "orca".into(),
+                coef: 1.0,
+                decay_steps: 1_000_000,
             },
             checkpoint_every: 20,
             env,
@@ -244,9 +289,20 @@ impl TrainConfig {
             penalty_coef: 1.0,
             ppo: PpoConfig::paper(),
             lagrange: LagrangeConfig::default(),
+            imitation: ImitationConfig::default(),
             checkpoint_every: 200,
             env,
         }
+    }
+
+    /// This config with the fields of a TOML text overriding it, at every depth: what the text
+    /// leaves out keeps this config's value (a partial `[ppo]` table does not fall back to other
+    /// defaults).
+    pub fn overlay(&self, text: &str) -> Result<Self, toml::de::Error> {
+        let over: toml::Table = text.parse()?;
+        let mut table = toml::Table::try_from(self).map_err(serde::de::Error::custom)?;
+        sonic_sim::config::merge(&mut table, over);
+        table.try_into()
     }
 
     /// Environment steps per update.
@@ -302,6 +358,17 @@ impl TrainConfig {
                 return Err(bad(field, v, format!("a finite number in [{lo}, {hi}]")));
             }
         }
+        if !["none", "orca"].contains(&self.imitation.expert.as_str()) {
+            return Err(bad(
+                "imitation.expert",
+                &self.imitation.expert,
+                "none or orca",
+            ));
+        }
+        let c = self.imitation.coef;
+        if !(c.is_finite() && (0.0..=1e6).contains(&c)) {
+            return Err(bad("imitation.coef", c, "a finite number in [0, 1e6]"));
+        }
         if self.lagrange.window == 0 {
             return Err(bad("lagrange.window", 0, "at least 1"));
         }
@@ -313,5 +380,53 @@ impl TrainConfig {
             .validate()
             .map_err(|e| bad("env.world", e.field.clone(), e.to_string()))?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn imitation_weight_falls_linearly_to_zero() {
+        let c = ImitationConfig {
+            expert: "orca".into(),
+            coef: 2.0,
+            decay_steps: 100,
+        };
+        assert_eq!(c.weight(0), 2.0);
+        assert_eq!(c.weight(50), 1.0);
+        assert_eq!(c.weight(100), 0.0);
+        assert_eq!(c.weight(1_000), 0.0);
+        let none = ImitationConfig {
+            expert: "none".into(),
+            ..c
+        };
+        assert_eq!(none.weight(0), 0.0);
+    }
+
+    #[test]
+    fn a_partial_table_keeps_the_base_values_around_it() {
+        let base = TrainConfig::default();
+        let cfg = base
+            .overlay("[ppo]\naction_std = 0.3\n[env.world.robot]\nv_pref_mps = 0.7\n")
+            .unwrap();
+        assert_eq!(cfg.ppo.action_std, 0.3);
+        assert_eq!(cfg.ppo.num_envs, base.ppo.num_envs);
+        assert_eq!(cfg.ppo.lr, base.ppo.lr);
+        assert_eq!(cfg.env.world.robot.v_pref_mps, 0.7);
+        assert!(!cfg.env.world.ground_truth_futures);
+        let paper = TrainConfig::paper().overlay("seed = 7\n").unwrap();
+        assert_eq!(paper.ppo, PpoConfig::paper());
+        assert_eq!(paper.seed, 7);
+        let err = base.overlay("[ppo]\nepochz = 3\n").unwrap_err();
+        assert!(err.to_string().contains("epochz"), "{err}");
+    }
+
+    #[test]
+    fn unknown_expert_is_refused_by_name() {
+        let mut cfg = TrainConfig::default();
+        cfg.imitation.expert = "oracle".into();
+        assert_eq!(cfg.validate().unwrap_err().field, "imitation.expert");
     }
 }

@@ -29,7 +29,8 @@ enum Command {
         /// Run directory.
         #[arg(long)]
         out: PathBuf,
-        /// Training config (TOML, the fields of TrainConfig); flags below override it.
+        /// Training config (TOML, any subset of the fields of TrainConfig, over the tuned defaults
+        /// or over --paper); flags below override it.
         #[arg(long)]
         config: Option<PathBuf>,
         /// Start from the paper's hyper-parameters (F.1) instead of the tuned defaults.
@@ -142,15 +143,18 @@ fn build_config(
     envs: Option<usize>,
     seed: Option<u64>,
 ) -> anyhow::Result<TrainConfig> {
-    let mut cfg = match path {
-        Some(p) => {
-            let text =
-                std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
-            toml::from_str(&text).with_context(|| format!("parsing {}", p.display()))?
-        }
-        None if paper => TrainConfig::paper(),
-        None => TrainConfig::default(),
+    let mut cfg = if paper {
+        TrainConfig::paper()
+    } else {
+        TrainConfig::default()
     };
+    if let Some(p) = path {
+        let text =
+            std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
+        cfg = cfg
+            .overlay(&text)
+            .with_context(|| format!("config file {}", p.display()))?;
+    }
     if let Some(p) = preset {
         cfg.net = NetConfig::preset(&p)
             .with_context(|| format!("unknown preset {p:?} (expected compact or paper)"))?;

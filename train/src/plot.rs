@@ -23,7 +23,7 @@ const FONT_FAMILY: &str = "sans-serif";
 static FONT_BYTES: &[u8] = include_bytes!("../../sim/assets/DejaVuSans.ttf");
 
 /// The CSV columns, in order.
-pub const CSV_HEADER: &str = "update,steps,wall_s,reward,cost,intrusion,cost_limit,lambda,sr,cr,tr,episodes,policy_loss,value_loss,cost_value_loss,grad_norm,approx_kl,steps_per_s,sim_s,act_s,learn_s";
+pub const CSV_HEADER: &str = "update,steps,wall_s,reward,cost,intrusion,cost_limit,lambda,sr,cr,tr,episodes,policy_loss,value_loss,cost_value_loss,grad_norm,approx_kl,imitation_loss,steps_per_s,sim_s,act_s,learn_s";
 
 /// Writes `rows` as CSV to `path`.
 pub fn write_csv(rows: &[CurveRow], path: &Path) -> Result<(), PlotError> {
@@ -31,10 +31,10 @@ pub fn write_csv(rows: &[CurveRow], path: &Path) -> Result<(), PlotError> {
     s.push('\n');
     for r in rows {
         s.push_str(&format!(
-            "{},{},{:.1},{:.4},{:.4},{:.4},{},{:.5},{:.4},{:.4},{:.4},{},{:.5},{:.5},{:.5},{:.4},{:.5},{:.1},{:.3},{:.3},{:.3}\n",
+            "{},{},{:.1},{:.4},{:.4},{:.4},{},{:.5},{:.4},{:.4},{:.4},{},{:.5},{:.5},{:.5},{:.4},{:.5},{:.5},{:.1},{:.3},{:.3},{:.3}\n",
             r.update, r.steps, r.wall_s, r.reward, r.cost, r.intrusion, r.cost_limit, r.lambda,
             r.sr, r.cr, r.tr, r.episodes, r.policy_loss, r.value_loss, r.cost_value_loss,
-            r.grad_norm, r.approx_kl, r.steps_per_s, r.sim_s, r.act_s, r.learn_s
+            r.grad_norm, r.approx_kl, r.imitation_loss, r.steps_per_s, r.sim_s, r.act_s, r.learn_s
         ));
     }
     std::fs::write(path, s).map_err(|e| PlotError {

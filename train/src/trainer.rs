@@ -22,6 +22,7 @@ use rand_distr::{Distribution, StandardNormal};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use sonic_models::observation::OBS_LEN;
+use sonic_sim::policy::{OrcaRobot, RobotPolicy};
 use sonic_sim::sonic_env::{EnvError, SonicEnv};
 use sonic_sim::world::Event;
 
@@ -136,6 +137,7 @@ struct SlotState {
 
 struct Slot {
     env: SonicEnv,
+    expert: OrcaRobot,
     rng: ChaCha8Rng,
     state: SlotState,
 }
@@ -186,6 +188,9 @@ pub struct CurveRow {
     pub grad_norm: f64,
     /// Mean approximate KL(old || new).
     pub approx_kl: f64,
+    /// Mean imitation loss |mean - expert|^2 (0 once the expert's weight is 0).
+    #[serde(default)]
+    pub imitation_loss: f64,
     /// Environment steps per second in this update.
     pub steps_per_s: f64,
     /// Seconds stepping the environments (simulation and perception).
@@ -232,6 +237,8 @@ struct Rollout {
     rewards: Vec<f64>,
     costs: Vec<f64>,
     dones: Vec<bool>,
+    /// The expert's velocity at each state (zeros without an expert).
+    expert: Vec<[f64; 2]>,
     h0: Vec<f32>,
 }
 
@@ -294,6 +301,7 @@ impl Trainer {
                 let rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ (0xac7 << 32 | i as u64));
                 let mut slot = Slot {
                     env: template.clone(),
+                    expert: OrcaRobot::default(),
                     state: SlotState {
                         episode_seed: 0,
                         episodes_started: 0,
@@ -483,7 +491,7 @@ impl Trainer {
 
     fn curve_row(
         &self,
-        losses: [f64; 5],
+        losses: [f64; 6],
         steps_per_s: f64,
         sim_s: f64,
         act_s: f64,
@@ -510,6 +518,7 @@ impl Trainer {
             cost_value_loss: losses[2],
             grad_norm: losses[3],
             approx_kl: losses[4],
+            imitation_loss: losses[5],
             steps_per_s,
             sim_s,
             act_s,
@@ -568,6 +577,7 @@ impl Trainer {
             rewards: Vec::with_capacity(e * t_len),
             costs: Vec::with_capacity(e * t_len),
             dones: Vec::with_capacity(e * t_len),
+            expert: Vec::with_capacity(e * t_len),
             h0: self
                 .slots
                 .iter()
@@ -576,6 +586,7 @@ impl Trainer {
         };
         let (mut sim_s, mut act_s) = (0.0, 0.0);
         let cfg = self.cfg.clone();
+        let label = cfg.imitation.weight(self.steps) > 0.0;
         for _ in 0..t_len {
             let t0 = Instant::now();
             let obs: Vec<[f32; OBS_LEN]> = self
@@ -600,7 +611,7 @@ impl Trainer {
                     slot.state
                         .hidden
                         .copy_from_slice(&h_next[i * g..(i + 1) * g]);
-                    step_slot(slot, &cfg, i, means[i], std)
+                    step_slot(slot, &cfg, i, means[i], std, label)
                 })
                 .collect();
             sim_s += t1.elapsed().as_secs_f64();
@@ -614,6 +625,7 @@ impl Trainer {
                 ro.rewards.push(r.reward);
                 ro.costs.push(r.cost);
                 ro.dones.push(r.finished.is_some());
+                ro.expert.push(r.expert);
                 if let Some(stat) = r.finished {
                     self.episodes.push_back(stat);
                     self.episodes_total += 1;
@@ -639,14 +651,15 @@ impl Trainer {
         adv: &[f64],
         ret_r: &[f64],
         ret_c: &[f64],
-    ) -> Result<([f64; 5], [f64; 3], [f64; 3]), TrainError> {
+    ) -> Result<([f64; 6], [f64; 3], [f64; 3]), TrainError> {
         let p = self.cfg.ppo.clone();
         let net_cfg = self.cfg.net;
         let e = p.num_envs;
         let t_len = p.rollout_len;
         let per = e / p.minibatches;
         let g = net_cfg.gru;
-        let mut sums = [0.0f64; 5];
+        let mut sums = [0.0f64; 6];
+        let imitation = self.cfg.imitation.weight(self.steps) as f32;
         let mut count = 0.0f64;
         let mut order: Vec<usize> = (0..e).collect();
         let dev = self.device.clone();
@@ -689,7 +702,7 @@ impl Trainer {
                         .trunk
                         .sequence(&net_cfg, obs.clone(), h0.clone(), masks.clone(), t_len);
                 let heads = self.ac.heads(outs);
-                let z = (actions - heads.mean) / std;
+                let z = (actions - heads.mean.clone()) / std;
                 let logp: Tensor<1> = (z.clone() * z).sum_dim(1).reshape([idx.len()]) * (-0.5)
                     - 2.0 * (std.ln() + 0.5 * (2.0 * std::f32::consts::PI).ln());
                 let log_ratio = logp - old_logp;
@@ -706,9 +719,22 @@ impl Trainer {
                 let (couts, _) = self.cost.trunk.sequence(&net_cfg, obs, h0, masks, t_len);
                 let vc: Tensor<1> = self.cost.value(couts).reshape([idx.len()]);
                 let cost_loss = (vc - ret_ct).powi_scalar(2).mean() * 0.5;
-                let loss = value_loss.clone() * (p.value_coef as f32)
+                let mut loss = value_loss.clone() * (p.value_coef as f32)
                     + policy_loss.clone()
                     + cost_loss.clone() * (p.cost_value_coef as f32);
+                let mut imitation_loss = 0.0;
+                if imitation > 0.0 {
+                    let expert: Vec<f32> = idx
+                        .iter()
+                        .flat_map(|&i| [ro.expert[i][0] as f32, ro.expert[i][1] as f32])
+                        .collect();
+                    let expert =
+                        Tensor::<2>::from_data(TensorData::new(expert, [idx.len(), 2]), &dev);
+                    let d = heads.mean.clone() - expert;
+                    let l: Tensor<1> = (d.clone() * d).sum_dim(1).reshape([idx.len()]).mean();
+                    imitation_loss = f64::from(l.clone().into_scalar::<f32>());
+                    loss = loss + l * imitation;
+                }
                 let scalar = |t: Tensor<1>| f64::from(t.into_scalar::<f32>());
                 let loss_v = scalar(loss.clone());
                 if !loss_v.is_finite() {
@@ -740,6 +766,7 @@ impl Trainer {
                 }
                 sums[3] += norm;
                 sums[4] += kl;
+                sums[5] += imitation_loss;
                 count += 1.0;
             }
             epoch_means.push(epoch);
@@ -897,6 +924,7 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
 
 struct StepResult {
     action: [f64; 2],
+    expert: [f64; 2],
     logp: f64,
     reward: f64,
     cost: f64,
@@ -915,13 +943,15 @@ fn start_episode(slot: &mut Slot, cfg: &TrainConfig, env: usize) {
     slot.env.reset(slot.state.episode_seed);
 }
 
-/// Samples an action around `mean`, steps the env, and resets it when the episode ends.
+/// Samples an action around `mean`, steps the env, and resets it when the episode ends; with
+/// `label`, the expert's velocity at the state before the step comes back too.
 fn step_slot(
     slot: &mut Slot,
     cfg: &TrainConfig,
     env: usize,
     mean: [f64; 2],
     std: f64,
+    label: bool,
 ) -> StepResult {
     let noise: [f64; 2] = [
         StandardNormal.sample(&mut slot.rng),
@@ -930,6 +960,12 @@ fn step_slot(
     let action = [mean[0] + std * noise[0], mean[1] + std * noise[1]];
     // The log-prob is that of the unclipped sample (E "Action distribution"); the world clips.
     let logp = ppo::gaussian_log_prob(&action, &mean, std);
+    let expert = if label {
+        let v = slot.expert.act(slot.env.world());
+        [v.x, v.y]
+    } else {
+        [0.0; 2]
+    };
     let out = slot.env.step(Vector2::new(action[0], action[1]));
     slot.state.actions.push(action);
     slot.state.mask = 1.0;
@@ -970,6 +1006,7 @@ fn step_slot(
     }
     StepResult {
         action,
+        expert,
         logp,
         reward,
         cost,

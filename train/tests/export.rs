@@ -59,8 +59,8 @@ fn round_trip(preset: &str) {
         let o = Tensor::<2>::from_data(TensorData::new(flat.to_vec(), [1, OBS_LEN]), &device);
         let (mean, h_next) = net.act(&cfg.net, o, h);
         h = h_next;
-        let mean: Vec<f32> = mean.into_data().to_vec().unwrap();
-        let hb: Vec<f32> = h.clone().into_data().to_vec().unwrap();
+        let mean: Vec<f32> = mean.into_data().try_to_vec().unwrap();
+        let hb: Vec<f32> = h.clone().into_data().try_to_vec().unwrap();
         let mut out = PolicyOutput::default();
         tract
             .step(

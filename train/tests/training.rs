@@ -1,6 +1,7 @@
 //! End-to-end checks of the trainer: a tiny run moves its losses and lambda the right way, and a
 //! resumed run equals an uninterrupted one.
 
+use sonic_train::config::ImitationConfig;
 use sonic_train::net::NetConfig;
 use sonic_train::{TrainConfig, Trainer, Variant};
 
@@ -32,7 +33,31 @@ fn tiny() -> TrainConfig {
     cfg.ppo.cost_lr = 1e-3;
     cfg.lagrange.lr = 0.05;
     cfg.checkpoint_every = 1;
+    // PPO-Lagrangian alone here; the expert has its own test.
+    cfg.imitation = ImitationConfig::default();
     cfg
+}
+
+#[test]
+fn imitation_pulls_the_mean_towards_the_expert_then_stops() {
+    let mut cfg = tiny();
+    let steps_per_update = cfg.steps_per_update();
+    cfg.imitation = ImitationConfig {
+        expert: "orca".into(),
+        coef: 1.0,
+        decay_steps: 10 * steps_per_update,
+    };
+    let mut t = Trainer::new(&cfg).unwrap();
+    let rows: Vec<_> = (0..12).map(|_| t.update().unwrap()).collect();
+    let (first, last) = (rows[0].imitation_loss, rows[8].imitation_loss);
+    assert!(first > 0.0, "the expert labels the visited states");
+    assert!(
+        last < 0.8 * first,
+        "imitation loss {first} -> {last} after 9 updates"
+    );
+    // The weight is 0 from decay_steps on: no labels, no loss.
+    assert_eq!(rows[10].imitation_loss, 0.0);
+    assert_eq!(rows[11].imitation_loss, 0.0);
 }
 
 #[test]
