@@ -683,12 +683,14 @@ impl Trainer {
                 let h0 = Tensor::<2>::from_data(TensorData::new(h0, [b, g]), &dev);
                 let masks: Vec<f32> = idx.iter().map(|&i| ro.masks[i]).collect();
                 let masks = Tensor::<2>::from_data(TensorData::new(masks, [idx.len(), 1]), &dev);
-                let actions: Vec<f32> = idx
-                    .iter()
-                    .flat_map(|&i| [ro.actions[i][0] as f32, ro.actions[i][1] as f32])
-                    .collect();
-                let actions =
-                    Tensor::<2>::from_data(TensorData::new(actions, [idx.len(), 2]), &dev);
+                let pairs = |v: &[[f64; 2]]| {
+                    let flat = idx
+                        .iter()
+                        .flat_map(|&i| [v[i][0] as f32, v[i][1] as f32])
+                        .collect::<Vec<f32>>();
+                    Tensor::<2>::from_data(TensorData::new(flat, [idx.len(), 2]), &dev)
+                };
+                let actions = pairs(&ro.actions);
                 let col =
                     |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [idx.len()]), &dev);
                 let old_logp = col(pick_f32(&ro.logp));
@@ -724,13 +726,7 @@ impl Trainer {
                     + cost_loss.clone() * (p.cost_value_coef as f32);
                 let mut imitation_loss = 0.0;
                 if imitation > 0.0 {
-                    let expert: Vec<f32> = idx
-                        .iter()
-                        .flat_map(|&i| [ro.expert[i][0] as f32, ro.expert[i][1] as f32])
-                        .collect();
-                    let expert =
-                        Tensor::<2>::from_data(TensorData::new(expert, [idx.len(), 2]), &dev);
-                    let d = heads.mean.clone() - expert;
+                    let d = heads.mean.clone() - pairs(&ro.expert);
                     let l: Tensor<1> = (d.clone() * d).sum_dim(1).reshape([idx.len()]).mean();
                     imitation_loss = f64::from(l.clone().into_scalar::<f32>());
                     loss = loss + l * imitation;
