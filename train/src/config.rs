@@ -236,8 +236,8 @@ pub struct TrainConfig {
 impl Default for TrainConfig {
     /// Tuned for 2 CPU cores (docs/training.md): the compact network, 64 envs x 64 steps (learning
     /// is bound by the per-op cost of small batches: 64 envs give 2.4x the steps/s of 16), 4 epochs
-    /// of 4 mini-batches, lr 3e-4 (10x the paper's, which assumes 2e7 steps), std 0.5, and the
-    /// ORCA expert's guidance over the first 1e6 steps.
+    /// of 4 mini-batches, lr 3e-4 (10x the paper's, which assumes 2e7 steps), std 0.3, and the
+    /// ORCA expert's guidance (weight 10, over the first 1e6 steps). docs/training.md says why.
     fn default() -> Self {
         let mut env = SonicEnvConfig::default();
         env.world.ground_truth_futures = false;
@@ -257,7 +257,7 @@ impl Default for TrainConfig {
                 cost_lr: 3e-4,
                 clip: 0.2,
                 cost_max_grad_norm: 0.5,
-                action_std: 0.5,
+                action_std: 0.3,
                 ..PpoConfig::paper()
             },
             lagrange: LagrangeConfig {
@@ -266,7 +266,7 @@ impl Default for TrainConfig {
             },
             imitation: ImitationConfig {
                 expert: "orca".into(),
-                coef: 1.0,
+                coef: 10.0,
                 decay_steps: 1_000_000,
             },
             checkpoint_every: 20,

@@ -205,6 +205,9 @@ pub struct CurveRow {
     /// The same for the last epoch: on the same data, each should be below the first.
     #[serde(default)]
     pub last_epoch: [f64; 3],
+    /// Mean imitation loss of the first and the last PPO epoch of this update (same data).
+    #[serde(default)]
+    pub imitation_fit: [f64; 2],
 }
 
 /// Checkpoint metadata (the weights are in a binary file beside it).
@@ -483,8 +486,9 @@ impl Trainer {
             act_s,
             learn_s,
         );
-        row.first_epoch = first_epoch;
-        row.last_epoch = last_epoch;
+        row.first_epoch = [first_epoch[0], first_epoch[1], first_epoch[2]];
+        row.last_epoch = [last_epoch[0], last_epoch[1], last_epoch[2]];
+        row.imitation_fit = [first_epoch[3], last_epoch[3]];
         self.curves.push(row.clone());
         Ok(row)
     }
@@ -525,6 +529,7 @@ impl Trainer {
             learn_s,
             first_epoch: [0.0; 3],
             last_epoch: [0.0; 3],
+            imitation_fit: [0.0; 2],
         }
     }
 
@@ -644,14 +649,15 @@ impl Trainer {
     }
 
     /// The PPO epochs (F.2 step 5). Returns mean [policy loss, value loss, cost value loss,
-    /// grad norm, approx KL], and the first and last epochs' mean [policy, value, cost value] loss.
+    /// grad norm, approx KL, imitation loss], and the first and last epochs' mean [policy, value,
+    /// cost value, imitation] loss.
     fn ppo_epochs(
         &mut self,
         ro: &Rollout,
         adv: &[f64],
         ret_r: &[f64],
         ret_c: &[f64],
-    ) -> Result<([f64; 6], [f64; 3], [f64; 3]), TrainError> {
+    ) -> Result<([f64; 6], [f64; 4], [f64; 4]), TrainError> {
         let p = self.cfg.ppo.clone();
         let net_cfg = self.cfg.net;
         let e = p.num_envs;
@@ -666,7 +672,7 @@ impl Trainer {
         let std = p.action_std as f32;
         let mut epoch_means = Vec::with_capacity(p.epochs);
         for _ in 0..p.epochs {
-            let mut epoch = [0.0f64; 3];
+            let mut epoch = [0.0f64; 4];
             order.shuffle(&mut self.rng);
             for mb in order.chunks(per) {
                 let b = mb.len();
@@ -755,14 +761,19 @@ impl Trainer {
                 self.cost_adam.step(&mut self.cost_params, &g_cost);
                 self.ac = net::load(self.ac.clone(), &self.ac_params);
                 self.cost = net::load(self.cost.clone(), &self.cost_params);
-                let l = [scalar(policy_loss), scalar(value_loss), scalar(cost_loss)];
-                for k in 0..3 {
-                    sums[k] += l[k];
+                let l = [
+                    scalar(policy_loss),
+                    scalar(value_loss),
+                    scalar(cost_loss),
+                    imitation_loss,
+                ];
+                for k in 0..4 {
                     epoch[k] += l[k] / p.minibatches as f64;
                 }
-                sums[3] += norm;
-                sums[4] += kl;
-                sums[5] += imitation_loss;
+                // [policy, value, cost value, grad norm, KL, imitation]
+                for (sum, v) in sums.iter_mut().zip([l[0], l[1], l[2], norm, kl, l[3]]) {
+                    *sum += v;
+                }
                 count += 1.0;
             }
             epoch_means.push(epoch);

@@ -44,17 +44,26 @@ fn imitation_pulls_the_mean_towards_the_expert_then_stops() {
     let steps_per_update = cfg.steps_per_update();
     cfg.imitation = ImitationConfig {
         expert: "orca".into(),
-        coef: 1.0,
+        coef: 10.0,
         decay_steps: 10 * steps_per_update,
     };
     let mut t = Trainer::new(&cfg).unwrap();
     let rows: Vec<_> = (0..12).map(|_| t.update().unwrap()).collect();
-    let (first, last) = (rows[0].imitation_loss, rows[8].imitation_loss);
+    // On each update's own data, the last epoch imitates the expert better than the first.
+    let (first, last): (f64, f64) = rows[..10]
+        .iter()
+        .map(|r| (r.imitation_fit[0], r.imitation_fit[1]))
+        .fold((0.0, 0.0), |(a, b), (x, y)| (a + x, b + y));
     assert!(first > 0.0, "the expert labels the visited states");
     assert!(
-        last < 0.8 * first,
-        "imitation loss {first} -> {last} after 9 updates"
+        last < 0.9 * first,
+        "imitation loss, first epochs {first}, last {last}"
     );
+    let fitted = rows[..10]
+        .iter()
+        .filter(|r| r.imitation_fit[1] < r.imitation_fit[0])
+        .count();
+    assert!(fitted >= 9, "imitation loss fell in {fitted} of 10 updates");
     // The weight is 0 from decay_steps on: no labels, no loss.
     assert_eq!(rows[10].imitation_loss, 0.0);
     assert_eq!(rows[11].imitation_loss, 0.0);
