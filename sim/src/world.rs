@@ -570,7 +570,7 @@ impl World {
         self.refresh_visibility();
         // 10. Random goal changes every interval.
         let every = (self.cfg.humans.goal_change_interval_s / dt).round() as u32;
-        if every > 0 && self.steps % every == 0 {
+        if every > 0 && self.steps.is_multiple_of(every) {
             self.change_goals();
         }
         // 11. Respawn arrivals as new people.

@@ -330,7 +330,7 @@ impl TrainConfig {
         if p.epochs == 0 {
             return Err(bad("ppo.epochs", p.epochs, "at least 1"));
         }
-        if p.minibatches == 0 || p.num_envs % p.minibatches != 0 {
+        if p.minibatches == 0 || !p.num_envs.is_multiple_of(p.minibatches) {
             return Err(bad(
                 "ppo.minibatches",
                 p.minibatches,

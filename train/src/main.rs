@@ -243,10 +243,12 @@ fn bench(updates: u64, presets: &str) -> anyhow::Result<()> {
     );
     println!("|---|---|---|---|---|---|---|");
     for p in presets.split(',') {
-        let mut cfg = TrainConfig::default();
-        cfg.net = NetConfig::preset(p).with_context(|| format!("unknown preset {p:?}"))?;
-        cfg.preset = p.to_owned();
-        cfg.total_steps = u64::MAX / 2;
+        let cfg = TrainConfig {
+            net: NetConfig::preset(p).with_context(|| format!("unknown preset {p:?}"))?,
+            preset: p.to_owned(),
+            total_steps: u64::MAX / 2,
+            ..TrainConfig::default()
+        };
         let mut t = Trainer::new(&cfg)?;
         t.update()?;
         let start = Instant::now();

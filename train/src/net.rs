@@ -111,7 +111,7 @@ impl NetConfig {
         if sizes.iter().any(|&s| s == 0 || s > 4096) {
             return Err("every size must be in 1..=4096".into());
         }
-        if self.embed2 % self.heads != 0 {
+        if !self.embed2.is_multiple_of(self.heads) {
             return Err(format!(
                 "embed2 {} is not a multiple of heads {}",
                 self.embed2, self.heads

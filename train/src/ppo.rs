@@ -9,6 +9,7 @@ use serde::{Deserialize, Serialize};
 /// `rewards[t]`, `values[t]` for t = 0..T; `dones[t]` = the episode ended with transition t (so
 /// nothing is bootstrapped across it, timeouts included: use_proper_time_limits is False, F.1);
 /// `last_value` = V(s_T). Writes advantages and returns (= advantage + value).
+#[allow(clippy::too_many_arguments)] // the GAE inputs and its two outputs, all named as in F.2
 pub fn gae(
     rewards: &[f64],
     values: &[f64],

@@ -229,6 +229,9 @@ struct CheckpointMeta {
     tensor_sizes: Vec<usize>,
 }
 
+/// Mean [policy, value, cost value, imitation] loss of one PPO epoch.
+type EpochLoss = [f64; 4];
+
 /// Rollout storage for one update, time-major (index t * E + e).
 struct Rollout {
     obs: Vec<[f32; OBS_LEN]>,
@@ -657,7 +660,7 @@ impl Trainer {
         adv: &[f64],
         ret_r: &[f64],
         ret_c: &[f64],
-    ) -> Result<([f64; 6], [f64; 4], [f64; 4]), TrainError> {
+    ) -> Result<([f64; 6], EpochLoss, EpochLoss), TrainError> {
         let p = self.cfg.ppo.clone();
         let net_cfg = self.cfg.net;
         let e = p.num_envs;

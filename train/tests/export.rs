@@ -35,9 +35,11 @@ fn random_observation(rng: &mut ChaCha8Rng) -> (Observation, [f32; OBS_LEN]) {
 }
 
 fn round_trip(preset: &str) {
-    let mut cfg = TrainConfig::default();
-    cfg.net = NetConfig::preset(preset).unwrap();
-    cfg.preset = preset.into();
+    let mut cfg = TrainConfig {
+        net: NetConfig::preset(preset).unwrap(),
+        preset: preset.into(),
+        ..TrainConfig::default()
+    };
     cfg.ppo.num_envs = 2;
     cfg.ppo.minibatches = 1;
     let trainer = Trainer::new(&cfg).unwrap();

@@ -7,20 +7,22 @@ use sonic_train::{TrainConfig, Trainer, Variant};
 
 /// A small world and network so that a few updates take seconds.
 fn tiny() -> TrainConfig {
-    let mut cfg = TrainConfig::default();
-    cfg.net = NetConfig {
-        robot: 16,
-        embed1: 16,
-        embed2: 16,
-        heads: 2,
-        spatial: 16,
-        hr: 8,
-        enc: 8,
-        gru: 16,
-        out: 16,
-        mlp: 16,
+    let mut cfg = TrainConfig {
+        net: NetConfig {
+            robot: 16,
+            embed1: 16,
+            embed2: 16,
+            heads: 2,
+            spatial: 16,
+            hr: 8,
+            enc: 8,
+            gru: 16,
+            out: 16,
+            mlp: 16,
+        },
+        preset: "tiny".into(),
+        ..TrainConfig::default()
     };
-    cfg.preset = "tiny".into();
     cfg.env.world.humans.count = 5;
     cfg.env.world.arena_half_m = 3.0;
     cfg.env.world.robot.min_start_goal_m = 3.0;
