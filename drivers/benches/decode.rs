@@ -3,22 +3,14 @@
 
 use criterion::{Criterion, Throughput, criterion_group, criterion_main};
 use sonic_drivers::rplidar::Decoder;
-use sonic_drivers::rplidar::protocol::{
-    Cabin, Capsule, Descriptor, SAMPLES_PER_CAPSULE, Sample, SendMode, ans,
-};
+use sonic_drivers::rplidar::protocol::{Cabin, Capsule, Descriptor, SAMPLES_PER_CAPSULE, Sample};
 use std::hint::black_box;
 
 const SAMPLES: usize = 20_000;
 const CAPSULES: usize = 1_000;
 
 fn standard_stream() -> Vec<u8> {
-    let mut v = Descriptor {
-        len: 5,
-        mode: SendMode::Loop,
-        data_type: ans::MEASUREMENT,
-    }
-    .encode()
-    .to_vec();
+    let mut v = Descriptor::STANDARD_SCAN.encode().to_vec();
     for i in 0..SAMPLES {
         let s = Sample {
             start: i % 400 == 0,
@@ -32,13 +24,7 @@ fn standard_stream() -> Vec<u8> {
 }
 
 fn express_stream() -> Vec<u8> {
-    let mut v = Descriptor {
-        len: 84,
-        mode: SendMode::Loop,
-        data_type: ans::MEASUREMENT_CAPSULED,
-    }
-    .encode()
-    .to_vec();
+    let mut v = Descriptor::EXPRESS_SCAN.encode().to_vec();
     for k in 0..CAPSULES {
         let mut cabins = [Cabin::default(); 16];
         for (j, c) in cabins.iter_mut().enumerate() {

@@ -9,3 +9,7 @@
 pub mod pty;
 pub mod rosmaster;
 pub mod rplidar;
+#[cfg(feature = "io")]
+pub mod serial;
+#[cfg(feature = "io")]
+mod worker;

@@ -47,6 +47,30 @@ impl PtyDevice {
     }
 }
 
+/// The symlink an emulated device keeps to its pty (see [`PtyDevice::open`]); it goes with the
+/// device's handle.
+pub(crate) struct Link(Option<PathBuf>);
+
+impl Link {
+    /// Owns `path`, if any.
+    pub(crate) fn new(path: Option<PathBuf>) -> Link {
+        Link(path)
+    }
+
+    /// The path a client opens: the link, else the pty `current()` names.
+    pub(crate) fn or_pty(&self, current: impl FnOnce() -> PathBuf) -> PathBuf {
+        self.0.clone().unwrap_or_else(current)
+    }
+}
+
+impl Drop for Link {
+    fn drop(&mut self) {
+        if let Some(path) = &self.0 {
+            let _ = std::fs::remove_file(path);
+        }
+    }
+}
+
 /// Whether an I/O error means that no client holds the pty open (the master reads a hang-up).
 pub fn is_hangup(e: &io::Error) -> bool {
     matches!(

@@ -13,6 +13,7 @@ use sonic_drivers::rplidar::{
     Emulator, EmulatorConfig, Faults, LidarConfig, LidarDriver, LidarError, LinkState,
     MotorControl, Rplidar, ScanMode,
 };
+use sonic_drivers::serial::SerialError;
 use sonic_models::scan::{Scan, ScanPoint};
 
 /// Range the test scene shows at a counter-clockwise bearing: a smooth, unambiguous profile.
@@ -344,6 +345,6 @@ fn never_blocks_beyond_the_timeout_without_a_device() {
     std::thread::sleep(Duration::from_millis(100));
     assert!(matches!(
         d.status().last_error,
-        Some(LidarError::Open { .. })
+        Some(LidarError::Serial(SerialError::Open { .. }))
     ));
 }

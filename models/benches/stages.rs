@@ -1,12 +1,13 @@
 //! Per-stage and whole-chain timings with 20 people and a 360-point scan (issue 3 goals, one core:
 //! DtACI < 5 us per tick, the chain < 100 us per tick).
 
+mod common;
+
 use std::hint::black_box;
 
+use common::TICKS;
 use criterion::{Criterion, criterion_group, criterion_main};
 use nalgebra::Vector2;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use sonic_models::Scan;
 use sonic_models::detect::{DetectionSet, Detector, DetectorConfig, GeometricDetector};
 use sonic_models::dtaci::{DtAci, DtAciConfig, RadiusSet};
@@ -16,43 +17,7 @@ use sonic_models::observation::{
 };
 use sonic_models::pipeline::{Perception, PerceptionConfig, PerceptionInput, PerceptionOutput};
 use sonic_models::predict::{ConstantVelocity, PredictionSet, Predictor, PredictorConfig};
-use sonic_models::synthetic::{Noise, Scene, Walkers, cast};
 use sonic_models::track::{TrackSet, Tracker, TrackerConfig};
-
-const PEOPLE: usize = 20;
-const TICKS: usize = 400;
-const DT_S: f64 = 0.25;
-
-/// 100 s of 20 walkers seen by a 360-beam laser with A1-like noise.
-fn scans() -> Vec<Scan> {
-    let mut rng = ChaCha8Rng::seed_from_u64(7);
-    let mut walkers = Walkers::new(PEOPLE, 5.0, &mut rng);
-    let mut circles = heapless::Vec::new();
-    (0..TICKS)
-        .map(|k| {
-            walkers.advance(DT_S);
-            walkers.circles(&mut circles);
-            let mut scan = Scan::default();
-            let noise = Noise {
-                sigma_m: 0.03,
-                dropout_prob: 0.01,
-            };
-            cast(
-                &Scene {
-                    circles: &circles,
-                    walls: &[],
-                },
-                360,
-                12.0,
-                noise,
-                &mut rng,
-                k as f64 * DT_S,
-                &mut scan,
-            );
-            scan
-        })
-        .collect()
-}
 
 /// The outputs of every stage for every tick, so that each stage can be timed on its own input.
 struct Recorded {
@@ -87,7 +52,7 @@ fn record(scans: &[Scan]) -> Recorded {
 }
 
 fn stages(c: &mut Criterion) {
-    let scans = scans();
+    let scans = common::scans();
     let rec = record(&scans);
     let mut k = 0;
     let mut next = move || {
@@ -126,35 +91,13 @@ fn stages(c: &mut Criterion) {
     let mut dtaci = DtAci::new(&DtAciConfig::default()).unwrap();
     let mut radii = RadiusSet::default();
     let mut set = PredictionSet::default();
-    let mut walkers = Walkers::new(PEOPLE, 5.0, &mut ChaCha8Rng::seed_from_u64(1));
-    let fill = |walkers: &Walkers, set: &mut PredictionSet| {
-        set.people.clear();
-        for (i, &(p, v, r)) in walkers.people.iter().enumerate() {
-            let future = core::array::from_fn(|k| p + v * (DT_S * (k + 1) as f64));
-            let pp = sonic_models::predict::PersonPrediction {
-                id: i as u64,
-                pos: p,
-                radius_m: r,
-                observed: true,
-                reported: true,
-                future,
-            };
-            let _ = set.people.push(pp);
-        }
-    };
+    let mut walkers = common::walkers();
     for _ in 0..10 {
-        walkers.advance(DT_S);
-        fill(&walkers, &mut set);
+        walkers.advance(common::DT_S);
+        common::predict(&walkers, &mut set);
         dtaci.step(&set, &mut radii);
     }
-    let frames: Vec<PredictionSet> = (0..TICKS)
-        .map(|_| {
-            walkers.advance(DT_S);
-            let mut s = PredictionSet::default();
-            fill(&walkers, &mut s);
-            s
-        })
-        .collect();
+    let frames = common::prediction_frames(&mut walkers);
     c.bench_function("dtaci_20_people_5_horizons", |b| {
         b.iter(|| dtaci.step(black_box(&frames[next()]), &mut radii))
     });

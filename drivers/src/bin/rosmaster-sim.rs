@@ -1,11 +1,13 @@
 //! `rosmaster-sim --pty`: a simulated ROSMASTER X3 base on a pseudo-terminal. Prints the pty path
 //! and stays up until interrupted, logging the ground-truth pose.
 
-use std::path::PathBuf;
+mod common;
+
 use std::time::Duration;
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 use clap::Parser;
+use common::PtyArgs;
 use sonic_drivers::rosmaster::{SimBase, SimBaseConfig};
 
 /// How often the pose is logged.
@@ -14,30 +16,21 @@ const REPORT_PERIOD: Duration = Duration::from_secs(2);
 #[derive(Parser, Debug)]
 #[command(about = "Simulated ROSMASTER X3 Mecanum base on a pty")]
 struct Args {
-    /// Serve on a new pseudo-terminal (the only transport).
-    #[arg(long)]
-    pty: bool,
-    /// Also keep a symlink to the pty here.
-    #[arg(long)]
-    link: Option<PathBuf>,
+    #[command(flatten)]
+    pty: PtyArgs,
 }
 
 fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .init();
+    common::init_logging();
     let args = Args::parse();
-    if !args.pty {
-        bail!("pass --pty: the simulated base serves on a pseudo-terminal");
-    }
+    args.pty.require("the simulated base")?;
     let base = SimBase::spawn(SimBaseConfig {
-        link: args.link.clone(),
+        link: args.pty.link.clone(),
         ..SimBaseConfig::default()
     })
     .context("starting the simulated base")?;
     println!("{}", base.path().display());
-    loop {
-        std::thread::sleep(REPORT_PERIOD);
+    common::report_every(REPORT_PERIOD, || {
         let s = base.state();
         tracing::info!(
             x_m = s.x_m,
@@ -46,5 +39,5 @@ fn main() -> anyhow::Result<()> {
             commands = s.motor_commands,
             "rosmaster-sim"
         );
-    }
+    })
 }

@@ -2,11 +2,13 @@
 //! few walking people in a room with the simulated LiDAR. Prints the pty path and stays up for
 //! successive clients until interrupted.
 
-use std::path::PathBuf;
+mod common;
+
 use std::time::Duration;
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 use clap::Parser;
+use common::PtyArgs;
 use nalgebra::Vector2;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
@@ -20,12 +22,8 @@ const REPORT_PERIOD: Duration = Duration::from_secs(10);
 #[derive(Parser, Debug)]
 #[command(about = "Emulated RPLIDAR A1 on a pty, scanning a simulated scene")]
 struct Args {
-    /// Serve on a new pseudo-terminal (the only transport).
-    #[arg(long)]
-    pty: bool,
-    /// Also keep a symlink to the pty here (as a udev rule would, e.g. /tmp/rplidar).
-    #[arg(long)]
-    link: Option<PathBuf>,
+    #[command(flatten)]
+    pty: PtyArgs,
     /// Revolutions per second.
     #[arg(long, default_value_t = 10.0)]
     rate_hz: f64,
@@ -90,19 +88,15 @@ fn scene(rate_hz: f64, seed: u64) -> anyhow::Result<impl FnMut(f64, &mut Scan) +
 }
 
 fn main() -> anyhow::Result<()> {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .init();
+    common::init_logging();
     let args = Args::parse();
-    if !args.pty {
-        bail!("pass --pty: the emulator serves on a pseudo-terminal");
-    }
+    args.pty.require("the emulator")?;
     let source = scene(args.rate_hz, args.seed)?;
     let emu = Emulator::spawn(
         EmulatorConfig {
             scan_rate_hz: args.rate_hz,
             seed: args.seed,
-            link: args.link.clone(),
+            link: args.pty.link.clone(),
             ..EmulatorConfig::default()
         },
         source,
@@ -115,11 +109,10 @@ fn main() -> anyhow::Result<()> {
         bad_checksum_prob: args.bad_checksum_prob,
     });
     println!("{}", emu.pty_path().display());
-    if let Some(link) = &args.link {
+    if let Some(link) = &args.pty.link {
         println!("{}", link.display());
     }
-    loop {
-        std::thread::sleep(REPORT_PERIOD);
+    common::report_every(REPORT_PERIOD, || {
         let s = emu.stats();
         tracing::info!(
             requests = s.requests,
@@ -129,5 +122,5 @@ fn main() -> anyhow::Result<()> {
             hangups = s.hangups,
             "rplidar-emu"
         );
-    }
+    })
 }

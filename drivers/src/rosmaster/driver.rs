@@ -2,21 +2,19 @@
 //! rate, falls back to zero by itself when the caller stops commanding, reads the board's reports
 //! into odometry and health, and reconnects after an unplug.
 
-use std::io::{self, Read, Write};
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex, MutexGuard};
-use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
-use serialport::{ClearBuffer, SerialPort};
+use serialport::TTYPort;
 use thiserror::Error;
 use tracing::{info, warn};
 
 use super::kinematics::MecanumGeometry;
 use super::protocol::{Command, FrameDecoder, FrameStats, ID_TO_HOST, Report, func};
 use crate::rplidar::monotonic_s;
+use crate::serial::{self, Backoff, SerialError, out_of_range};
+use crate::worker::{Shared, Worker};
 
 /// Driver settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -61,24 +59,9 @@ impl Default for MotorConfig {
 /// What can go wrong with the board link.
 #[derive(Clone, Debug, Error, PartialEq)]
 pub enum MotorError {
-    /// The port could not be opened.
-    #[error("cannot open {path}: {message}")]
-    Open {
-        /// The port.
-        path: String,
-        /// What the OS said.
-        message: String,
-    },
-    /// A read or write failed.
-    #[error("serial I/O failed while {during}: {message} ({kind:?})")]
-    Io {
-        /// What the driver was doing.
-        during: &'static str,
-        /// Error kind.
-        kind: io::ErrorKind,
-        /// What the OS said.
-        message: String,
-    },
+    /// The port could not be opened, or a read or write failed.
+    #[error(transparent)]
+    Serial(#[from] SerialError),
     /// A config field is out of range.
     #[error("motor config {field} = {value}: expected {expected}")]
     Config {
@@ -94,7 +77,7 @@ pub enum MotorError {
 impl MotorConfig {
     /// Checks every field; the error names the first bad one.
     pub fn validate(&self) -> Result<(), MotorError> {
-        let checks = [
+        let bad = out_of_range(&[
             ("control_rate_hz", self.control_rate_hz, 1.0, 200.0),
             ("command_timeout_s", self.command_timeout_s, 0.01, 10.0),
             (
@@ -110,15 +93,13 @@ impl MotorConfig {
                 self.backoff_min_s,
                 60.0,
             ),
-        ];
-        for (field, v, lo, hi) in checks {
-            if !(v.is_finite() && v >= lo && v <= hi) {
-                return Err(MotorError::Config {
-                    field,
-                    value: v.to_string(),
-                    expected: "a finite value within the documented range",
-                });
-            }
+        ]);
+        if let Some((field, v)) = bad {
+            return Err(MotorError::Config {
+                field,
+                value: v.to_string(),
+                expected: "a finite value within the documented range",
+            });
         }
         if self.baud_rate == 0 {
             return Err(MotorError::Config {
@@ -186,73 +167,39 @@ pub struct BaseState {
     pub last_error: Option<MotorError>,
 }
 
+#[derive(Default)]
 struct Inner {
     command: WheelCommand,
     commanded_at: Option<Instant>,
     state: BaseState,
 }
 
-struct Shared {
-    inner: Mutex<Inner>,
-    stop: AtomicBool,
-}
-
-fn lock(m: &Mutex<Inner>) -> MutexGuard<'_, Inner> {
-    m.lock().unwrap_or_else(|p| p.into_inner())
-}
-
-/// The threaded board driver.
+/// The threaded board driver; dropping it leaves the wheels stopped and ends the thread.
 pub struct MotorDriver {
-    shared: Arc<Shared>,
-    thread: Option<JoinHandle<()>>,
+    worker: Worker<Inner>,
 }
 
 impl MotorDriver {
     /// Validates `config` and starts the driver thread.
     pub fn spawn(config: MotorConfig) -> Result<MotorDriver, MotorError> {
         config.validate()?;
-        let shared = Arc::new(Shared {
-            inner: Mutex::new(Inner {
-                command: WheelCommand::default(),
-                commanded_at: None,
-                state: BaseState::default(),
-            }),
-            stop: AtomicBool::new(false),
-        });
-        let s2 = shared.clone();
-        let thread = std::thread::Builder::new()
-            .name("rosmaster".into())
-            .spawn(move || run(&config, &s2))
-            .map_err(|e| MotorError::Io {
-                during: "starting the driver thread",
-                kind: e.kind(),
-                message: e.to_string(),
-            })?;
-        Ok(MotorDriver {
-            shared,
-            thread: Some(thread),
+        let worker = Worker::spawn("rosmaster", Inner::default(), move |shared| {
+            run(&config, &shared)
         })
+        .map_err(|e| SerialError::io("starting the driver thread", &e))?;
+        Ok(MotorDriver { worker })
     }
 
     /// Sets the wheel speeds to send from now on (until the command timeout).
     pub fn set_wheels(&self, command: WheelCommand) {
-        let mut g = lock(&self.shared.inner);
+        let mut g = self.worker.shared().lock();
         g.command = command;
         g.commanded_at = Some(Instant::now());
     }
 
     /// A snapshot of odometry and health.
     pub fn state(&self) -> BaseState {
-        lock(&self.shared.inner).state.clone()
-    }
-}
-
-impl Drop for MotorDriver {
-    fn drop(&mut self) {
-        self.shared.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
+        self.worker.shared().lock().state.clone()
     }
 }
 
@@ -266,27 +213,27 @@ pub fn duty_for(radps: f32, max_radps: f64) -> i8 {
     }
 }
 
-fn run(config: &MotorConfig, shared: &Shared) {
-    let mut backoff = config.backoff_min_s;
+fn run(config: &MotorConfig, shared: &Shared<Inner>) {
+    let mut backoff = Backoff::new(config.backoff_min_s, config.backoff_max_s);
     let mut totals = FrameStats::default();
-    while !shared.stop.load(Ordering::Relaxed) {
+    while !shared.stopping() {
         let result = session(config, shared, &mut totals);
-        lock(&shared.inner).state.connected = false;
-        if shared.stop.load(Ordering::Relaxed) {
+        shared.lock().state.connected = false;
+        if shared.stopping() {
             break;
         }
         match result {
-            Ok(()) => backoff = config.backoff_min_s,
+            Ok(()) => backoff.reset(),
             Err(e) => {
-                warn!(error = %e, backoff_s = backoff, "motor board link failed; reconnecting");
-                lock(&shared.inner).state.last_error = Some(e);
+                warn!(
+                    error = %e,
+                    backoff_s = backoff.delay_s(),
+                    "motor board link failed; reconnecting"
+                );
+                shared.lock().state.last_error = Some(e);
             }
         }
-        let until = Instant::now() + Duration::from_secs_f64(backoff);
-        while Instant::now() < until && !shared.stop.load(Ordering::Relaxed) {
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        backoff = (backoff * 2.0).min(config.backoff_max_s);
+        backoff.wait(shared);
     }
 }
 
@@ -299,32 +246,16 @@ fn add(a: &mut FrameStats, b: &FrameStats) {
     a.unknown += b.unknown;
 }
 
-fn io_err(during: &'static str, e: &io::Error) -> MotorError {
-    MotorError::Io {
-        during,
-        kind: e.kind(),
-        message: e.to_string(),
-    }
-}
-
-fn write(port: &mut serialport::TTYPort, c: Command) -> Result<(), MotorError> {
-    port.write_all(&c.encode())
-        .map_err(|e| io_err("sending a command", &e))
+fn write(port: &mut TTYPort, c: Command) -> Result<(), SerialError> {
+    serial::write(port, &c.encode(), "sending a command")
 }
 
 fn session(
     config: &MotorConfig,
-    shared: &Shared,
+    shared: &Shared<Inner>,
     totals: &mut FrameStats,
 ) -> Result<(), MotorError> {
-    let mut port = serialport::new(config.port.to_string_lossy(), config.baud_rate)
-        .timeout(Duration::from_millis(5))
-        .open_native()
-        .map_err(|e| MotorError::Open {
-            path: config.port.display().to_string(),
-            message: e.to_string(),
-        })?;
-    let _ = port.clear(ClearBuffer::All);
+    let mut port = serial::open(&config.port, config.baud_rate, Duration::from_millis(5))?;
     if config.enable_reports {
         write(
             &mut port,
@@ -342,7 +273,7 @@ fn session(
         },
     )?;
     {
-        let mut g = lock(&shared.inner);
+        let mut g = shared.lock();
         g.state.connected = true;
         g.state.connects += 1;
     }
@@ -355,7 +286,7 @@ fn session(
     let mut timed_out = false;
     let mut last_speed_stamp: Option<f64> = None;
     let result = loop {
-        if shared.stop.load(Ordering::Relaxed) {
+        if shared.stopping() {
             // Leave the wheels stopped.
             let _ = write(&mut port, Command::Motor([0; 4]));
             break Ok(());
@@ -367,7 +298,7 @@ fn session(
                 next_tick = now + period;
             }
             let (cmd, fresh) = {
-                let g = lock(&shared.inner);
+                let g = shared.lock();
                 let fresh = g
                     .commanded_at
                     .is_some_and(|t| now.duration_since(t) <= timeout);
@@ -377,33 +308,32 @@ fn session(
                 timed_out = false;
                 cmd.radps.map(|w| duty_for(w, config.max_wheel_speed_radps))
             } else {
-                if !timed_out && lock(&shared.inner).commanded_at.is_some() {
+                if !timed_out && shared.lock().commanded_at.is_some() {
                     warn!(
                         timeout_s = config.command_timeout_s,
                         "no wheel command; sending zero"
                     );
-                    lock(&shared.inner).state.timeouts += 1;
+                    shared.lock().state.timeouts += 1;
                 }
                 timed_out = true;
                 [0; 4]
             };
             if let Err(e) = write(&mut port, Command::Motor(duty)) {
-                break Err(e);
+                break Err(e.into());
             }
-            let mut g = lock(&shared.inner);
+            let mut g = shared.lock();
             g.state.commands_sent += 1;
             g.state.last_duty = duty;
         }
-        let n = match port.read(&mut buf) {
+        let n = match serial::read(&mut port, &mut buf, "reading reports") {
             Ok(n) => n,
-            Err(e) if e.kind() == io::ErrorKind::TimedOut => 0,
-            Err(e) => break Err(io_err("reading reports", &e)),
+            Err(e) => break Err(e.into()),
         };
         if n == 0 {
             continue;
         }
         let mut unknown = 0;
-        let mut g = lock(&shared.inner);
+        let mut g = shared.lock();
         let st = &mut g.state;
         decoder.feed(&buf[..n], |function, payload| {
             match Report::parse(function, payload) {

@@ -106,6 +106,24 @@ pub fn encode_frame(id: u8, function: u8, payload: &[u8]) -> Result<FrameBytes, 
     Ok(f)
 }
 
+/// Checks that the payload `p` of `function` holds the `expected` bytes of its layout.
+fn check_payload(function: u8, p: &[u8], expected: usize) -> Result<(), FrameError> {
+    if p.len() < expected {
+        Err(FrameError::Payload {
+            function,
+            len: p.len(),
+            expected,
+        })
+    } else {
+        Ok(())
+    }
+}
+
+/// The little-endian i16 at byte `i` of `p`.
+fn i16_at(p: &[u8], i: usize) -> i16 {
+    i16::from_le_bytes([p[i], p[i + 1]])
+}
+
 /// A host-to-board command.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Command {
@@ -189,26 +207,15 @@ impl Command {
 
     /// Interprets a host frame (the board side).
     pub fn parse(function: u8, p: &[u8]) -> Result<Command, FrameError> {
-        let need = |expected: usize| {
-            if p.len() < expected {
-                Err(FrameError::Payload {
-                    function,
-                    len: p.len(),
-                    expected,
-                })
-            } else {
-                Ok(())
-            }
-        };
-        let i16_at = |i: usize| i16::from_le_bytes([p[i], p[i + 1]]);
+        let need = |expected| check_payload(function, p, expected);
         Ok(match function {
             func::MOTION => {
                 need(7)?;
                 Command::Motion {
                     car_type: p[0],
-                    vx_mmps: i16_at(1),
-                    vy_mmps: i16_at(3),
-                    wz_mradps: i16_at(5),
+                    vx_mmps: i16_at(p, 1),
+                    vy_mmps: i16_at(p, 3),
+                    wz_mradps: i16_at(p, 5),
                 }
             }
             func::MOTOR => {
@@ -324,34 +331,23 @@ impl Report {
 
     /// Interprets a board frame; `Ok(None)` for functions the host does not use.
     pub fn parse(function: u8, p: &[u8]) -> Result<Option<Report>, FrameError> {
-        let need = |expected: usize| {
-            if p.len() < expected {
-                Err(FrameError::Payload {
-                    function,
-                    len: p.len(),
-                    expected,
-                })
-            } else {
-                Ok(())
-            }
-        };
-        let i16_at = |i: usize| i16::from_le_bytes([p[i], p[i + 1]]);
+        let need = |expected| check_payload(function, p, expected);
         Ok(Some(match function {
             func::REPORT_SPEED => {
                 need(7)?;
                 Report::Speed {
-                    vx_mmps: i16_at(0),
-                    vy_mmps: i16_at(2),
-                    wz_mradps: i16_at(4),
+                    vx_mmps: i16_at(p, 0),
+                    vy_mmps: i16_at(p, 2),
+                    wz_mradps: i16_at(p, 4),
                     battery_dv: p[6],
                 }
             }
             func::REPORT_IMU_ATT => {
                 need(6)?;
                 Report::Attitude {
-                    roll: i16_at(0),
-                    pitch: i16_at(2),
-                    yaw: i16_at(4),
+                    roll: i16_at(p, 0),
+                    pitch: i16_at(p, 2),
+                    yaw: i16_at(p, 4),
                 }
             }
             func::REPORT_ENCODER => {
@@ -363,7 +359,7 @@ impl Report {
                 need(18)?;
                 let mut values = [0i16; 9];
                 for (k, v) in values.iter_mut().enumerate() {
-                    *v = i16_at(2 * k);
+                    *v = i16_at(p, 2 * k);
                 }
                 Report::ImuRaw { function, values }
             }

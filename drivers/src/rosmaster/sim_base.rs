@@ -6,16 +6,14 @@
 use std::f64::consts::TAU;
 use std::io::{self, Read, Write};
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex, MutexGuard};
-use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use tracing::{debug, info};
 
 use super::kinematics::{BodyTwist, MecanumGeometry};
 use super::protocol::{Command, FrameDecoder, FrameStats, ID_TO_BOARD, Report, func};
-use crate::pty::{PtyDevice, is_hangup};
+use crate::pty::{Link, PtyDevice, is_hangup};
+use crate::worker::{Shared, Worker};
 
 /// Settings of the simulated base.
 #[derive(Clone, Debug, PartialEq)]
@@ -83,59 +81,35 @@ struct Control {
 
 /// A running simulated base; dropping it stops the thread and closes the pty.
 pub struct SimBase {
-    control: Arc<Mutex<Control>>,
-    stop: Arc<AtomicBool>,
-    thread: Option<JoinHandle<()>>,
-    link: Option<PathBuf>,
-}
-
-fn lock(c: &Mutex<Control>) -> MutexGuard<'_, Control> {
-    c.lock().unwrap_or_else(|p| p.into_inner())
+    worker: Worker<Control>,
+    /// Removed after `worker` has stopped the thread (fields drop in order).
+    link: Link,
 }
 
 impl SimBase {
     /// Opens a pty and starts the base thread.
     pub fn spawn(config: SimBaseConfig) -> io::Result<SimBase> {
         let pty = PtyDevice::open(config.link.as_deref(), Duration::from_millis(2))?;
-        let control = Arc::new(Mutex::new(Control {
+        let link = Link::new(config.link.clone());
+        let control = Control {
             state: SimBaseState::default(),
             client_path: pty.client_path().to_path_buf(),
-        }));
-        let stop = Arc::new(AtomicBool::new(false));
-        let (c2, s2, link) = (control.clone(), stop.clone(), config.link.clone());
-        let thread = std::thread::Builder::new()
-            .name("rosmaster-sim".into())
-            .spawn(move || run(config, pty, &c2, &s2))?;
-        Ok(SimBase {
-            control,
-            stop,
-            thread: Some(thread),
-            link,
-        })
+        };
+        let worker = Worker::spawn("rosmaster-sim", control, move |control| {
+            run(config, pty, &control)
+        })?;
+        Ok(SimBase { worker, link })
     }
 
     /// The path a client opens (the symlink if configured).
     pub fn path(&self) -> PathBuf {
         self.link
-            .clone()
-            .unwrap_or_else(|| lock(&self.control).client_path.clone())
+            .or_pty(|| self.worker.shared().lock().client_path.clone())
     }
 
     /// Ground truth so far.
     pub fn state(&self) -> SimBaseState {
-        lock(&self.control).state.clone()
-    }
-}
-
-impl Drop for SimBase {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-        if let Some(l) = &self.link {
-            let _ = std::fs::remove_file(l);
-        }
+        self.worker.shared().lock().state.clone()
     }
 }
 
@@ -143,7 +117,7 @@ fn to_i16(v: f64) -> i16 {
     v.round().clamp(f64::from(i16::MIN), f64::from(i16::MAX)) as i16
 }
 
-fn run(config: SimBaseConfig, mut pty: PtyDevice, control: &Mutex<Control>, stop: &AtomicBool) {
+fn run(config: SimBaseConfig, mut pty: PtyDevice, control: &Shared<Control>) {
     let mut decoder = FrameDecoder::new(ID_TO_BOARD);
     let mut buf = [0u8; 256];
     let mut out: Vec<u8> = Vec::with_capacity(256);
@@ -153,10 +127,10 @@ fn run(config: SimBaseConfig, mut pty: PtyDevice, control: &Mutex<Control>, stop
     let mut last = Instant::now();
     let mut ticks = [0.0f64; 4];
     let max_w = config.max_wheel_speed_radps;
-    while !stop.load(Ordering::Relaxed) {
+    while !control.stopping() {
         match pty.port().read(&mut buf) {
             Ok(n) => {
-                let mut c = lock(control);
+                let mut c = control.lock();
                 let st = &mut c.state;
                 decoder.feed(&buf[..n], |function, payload| {
                     match Command::parse(function, payload) {
@@ -207,7 +181,7 @@ fn run(config: SimBaseConfig, mut pty: PtyDevice, control: &Mutex<Control>, stop
         let dt = now.duration_since(last).as_secs_f64();
         last = now;
         let twist = {
-            let mut c = lock(control);
+            let mut c = control.lock();
             let st = &mut c.state;
             let twist = config.geometry.forward(st.wheel_radps);
             let yaw_mid = st.yaw_rad + 0.5 * twist.wz_radps * dt;
@@ -215,15 +189,15 @@ fn run(config: SimBaseConfig, mut pty: PtyDevice, control: &Mutex<Control>, stop
             st.x_m += (co * twist.vx_mps - s * twist.vy_mps) * dt;
             st.y_m += (s * twist.vx_mps + co * twist.vy_mps) * dt;
             st.yaw_rad = (st.yaw_rad + twist.wz_radps * dt).rem_euclid(TAU);
-            for k in 0..4 {
-                ticks[k] += st.wheel_radps[k] * dt / TAU * config.encoder_ticks_per_rev;
-                st.encoders[k] = ticks[k].round() as i32;
+            for ((t, w), e) in ticks.iter_mut().zip(st.wheel_radps).zip(&mut st.encoders) {
+                *t += w * dt / TAU * config.encoder_ticks_per_rev;
+                *e = t.round() as i32;
             }
             twist
         };
         if reports_on && now >= next_report {
             next_report = now + config.report_period;
-            let st = lock(control).state.clone();
+            let st = control.lock().state.clone();
             let r = match report_kind {
                 0 => Report::Speed {
                     vx_mmps: to_i16(twist.vx_mps * 1000.0),
@@ -245,7 +219,7 @@ fn run(config: SimBaseConfig, mut pty: PtyDevice, control: &Mutex<Control>, stop
             };
             report_kind = (report_kind + 1) % 3;
             out.extend_from_slice(&r.encode());
-            lock(control).state.reports_sent += 1;
+            control.lock().state.reports_sent += 1;
         }
         if !out.is_empty() {
             match pty.port().write(&out) {

@@ -379,13 +379,7 @@ mod tests {
     }
 
     fn standard_stream(samples: &[Sample]) -> Vec<u8> {
-        let mut v = Descriptor {
-            len: 5,
-            mode: SendMode::Loop,
-            data_type: ans::MEASUREMENT,
-        }
-        .encode()
-        .to_vec();
+        let mut v = Descriptor::STANDARD_SCAN.encode().to_vec();
         for s in samples {
             v.extend_from_slice(&s.encode());
         }
@@ -454,13 +448,7 @@ mod tests {
 
     #[test]
     fn capsules_lose_only_their_neighbours_on_a_bad_checksum() {
-        let mut data = Descriptor {
-            len: 84,
-            mode: SendMode::Loop,
-            data_type: ans::MEASUREMENT_CAPSULED,
-        }
-        .encode()
-        .to_vec();
+        let mut data = Descriptor::EXPRESS_SCAN.encode().to_vec();
         for k in 0..10u16 {
             let c = Capsule {
                 start: k == 0,

@@ -7,11 +7,7 @@
 //! repeated errors it reports, backs off and reconnects. No call blocks the caller longer than the
 //! timeout it passes.
 
-use std::io::{self, Read, Write};
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Condvar, Mutex, MutexGuard};
-use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use serde::{Deserialize, Serialize};
@@ -25,6 +21,8 @@ use super::protocol::{
     DeviceInfo, FULL_TURN_Q6, Health, Measurement, ProtocolError, Request, SampleRate, ans, conf,
     q6_cw_to_ccw_rad, status,
 };
+use crate::serial::{self, Backoff, SerialError, out_of_range};
+use crate::worker::{Shared, Worker};
 
 /// Which scan the driver starts.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
@@ -111,43 +109,31 @@ impl LidarConfig {
         if self.baud_rate == 0 {
             return bad("baud_rate", "0".into(), "a positive baud rate (115200)");
         }
-        let times = [
-            ("reset_settle_s", self.reset_settle_s, 0.0),
-            ("answer_timeout_s", self.answer_timeout_s, 1e-3),
-            ("stall_timeout_s", self.stall_timeout_s, 1e-3),
-            ("backoff_min_s", self.backoff_min_s, 1e-3),
-            ("backoff_max_s", self.backoff_max_s, self.backoff_min_s),
-        ];
-        for (field, v, min) in times {
-            if !(v.is_finite() && v >= min && v <= 60.0) {
-                return bad(field, v.to_string(), "seconds in [min, 60]");
-            }
+        let times = out_of_range(&[
+            ("reset_settle_s", self.reset_settle_s, 0.0, 60.0),
+            ("answer_timeout_s", self.answer_timeout_s, 1e-3, 60.0),
+            ("stall_timeout_s", self.stall_timeout_s, 1e-3, 60.0),
+            ("backoff_min_s", self.backoff_min_s, 1e-3, 60.0),
+            (
+                "backoff_max_s",
+                self.backoff_max_s,
+                self.backoff_min_s,
+                60.0,
+            ),
+        ]);
+        match times {
+            Some((field, v)) => bad(field, v.to_string(), "seconds in [min, 60]"),
+            None => Ok(()),
         }
-        Ok(())
     }
 }
 
 /// Everything that can go wrong talking to the device.
 #[derive(Clone, Debug, Error, PartialEq)]
 pub enum LidarError {
-    /// The port could not be opened.
-    #[error("cannot open {path}: {message}")]
-    Open {
-        /// The port.
-        path: String,
-        /// What the OS said.
-        message: String,
-    },
-    /// A read or write failed (unplugged, hung up).
-    #[error("serial I/O failed while {during}: {message} ({kind:?})")]
-    Io {
-        /// What the driver was doing.
-        during: &'static str,
-        /// Error kind.
-        kind: io::ErrorKind,
-        /// What the OS said.
-        message: String,
-    },
+    /// The port could not be opened, or a read or write failed (unplugged, hung up).
+    #[error(transparent)]
+    Serial(#[from] SerialError),
     /// The device did not answer a request in time.
     #[error("no {what} answer (data type {data_type:#04x}) within {timeout_ms} ms")]
     NoAnswer {
@@ -219,16 +205,6 @@ pub enum LidarError {
     Stopped,
 }
 
-impl LidarError {
-    fn io(during: &'static str, e: &io::Error) -> Self {
-        LidarError::Io {
-            during,
-            kind: e.kind(),
-            message: e.to_string(),
-        }
-    }
-}
-
 /// Seconds on CLOCK_MONOTONIC: the clock of every stamp the drivers write, shared with the daemon.
 pub fn monotonic_s() -> f64 {
     clock_s(libc::CLOCK_MONOTONIC)
@@ -283,14 +259,7 @@ impl Rplidar {
         baud_rate: u32,
         answer_timeout: Duration,
     ) -> Result<Self, LidarError> {
-        let port = serialport::new(path.to_string_lossy(), baud_rate)
-            .timeout(Duration::from_millis(20))
-            .open_native()
-            .map_err(|e| LidarError::Open {
-                path: path.display().to_string(),
-                message: e.to_string(),
-            })?;
-        let _ = port.clear(ClearBuffer::All);
+        let port = serial::open(path, baud_rate, Duration::from_millis(20))?;
         Ok(Self {
             port,
             decoder: Decoder::new(),
@@ -308,10 +277,7 @@ impl Rplidar {
     fn send(&mut self, r: &Request) -> Result<(), LidarError> {
         // A new command ends whatever the decoder was in the middle of (`exitLoopMode` in the SDK).
         self.decoder.reset();
-        let bytes = r.encode();
-        self.port
-            .write_all(&bytes)
-            .map_err(|e| LidarError::io("sending a request", &e))?;
+        serial::write(&mut self.port, &r.encode(), "sending a request")?;
         Ok(())
     }
 
@@ -331,11 +297,7 @@ impl Rplidar {
         let until = Instant::now() + settle;
         // Read rather than sleep so that the banner does not sit in the kernel buffer.
         while Instant::now() < until {
-            match self.port.read(&mut self.buf) {
-                Ok(_) => {}
-                Err(e) if e.kind() == io::ErrorKind::TimedOut => {}
-                Err(e) => return Err(LidarError::io("waiting for the reset", &e)),
-            }
+            serial::read(&mut self.port, &mut self.buf, "waiting for the reset")?;
         }
         let _ = self.port.clear(ClearBuffer::Input);
         self.decoder.reset();
@@ -353,11 +315,7 @@ impl Rplidar {
         self.send(r)?;
         let deadline = Instant::now() + self.answer_timeout;
         loop {
-            let n = match self.port.read(&mut self.buf) {
-                Ok(n) => n,
-                Err(e) if e.kind() == io::ErrorKind::TimedOut => 0,
-                Err(e) => return Err(LidarError::io("waiting for an answer", &e)),
-            };
+            let n = serial::read(&mut self.port, &mut self.buf, "waiting for an answer")?;
             let mut got = None;
             let (decoder, buf) = (&mut self.decoder, &self.buf[..n]);
             decoder.feed(buf, |e| {
@@ -365,12 +323,12 @@ impl Rplidar {
                     data_type: t,
                     payload,
                 } = e
+                    && t == data_type
+                    && got.is_none()
                 {
-                    if t == data_type && got.is_none() {
-                        let k = payload.len().min(out.len());
-                        out[..k].copy_from_slice(&payload[..k]);
-                        got = Some(k);
-                    }
+                    let k = payload.len().min(out.len());
+                    out[..k].copy_from_slice(&payload[..k]);
+                    got = Some(k);
                 }
             });
             if let Some(k) = got {
@@ -526,11 +484,11 @@ impl Rplidar {
         self.send(&r)?;
         let deadline = Instant::now() + self.answer_timeout;
         while !self.decoder.streaming() {
-            let n = match self.port.read(&mut self.buf) {
-                Ok(n) => n,
-                Err(e) if e.kind() == io::ErrorKind::TimedOut => 0,
-                Err(e) => return Err(LidarError::io("waiting for the scan descriptor", &e)),
-            };
+            let n = serial::read(
+                &mut self.port,
+                &mut self.buf,
+                "waiting for the scan descriptor",
+            )?;
             // Measurements that arrive with the descriptor are dropped: the first revolution is
             // partial anyway.
             self.decoder.feed(&self.buf[..n], |_| {});
@@ -554,11 +512,7 @@ impl Rplidar {
     ) -> Result<usize, LidarError> {
         let wait = deadline.saturating_duration_since(Instant::now());
         let _ = self.port.set_timeout(wait.max(Duration::from_millis(1)));
-        let n = match self.port.read(&mut self.buf) {
-            Ok(n) => n,
-            Err(e) if e.kind() == io::ErrorKind::TimedOut => 0,
-            Err(e) => return Err(LidarError::io("reading scan data", &e)),
-        };
+        let n = serial::read(&mut self.port, &mut self.buf, "reading scan data")?;
         self.decoder.feed(&self.buf[..n], |e| {
             if let Event::Measurement(m) = e {
                 on_measurement(m);
@@ -625,26 +579,16 @@ pub struct ScanMeta {
     pub scan_rate_hz: f64,
 }
 
+#[derive(Default)]
 struct Inner {
     latest: Scan,
     seq: u64,
     status: LidarStatus,
 }
 
-struct Shared {
-    inner: Mutex<Inner>,
-    cv: Condvar,
-    stop: AtomicBool,
-}
-
-fn lock(m: &Mutex<Inner>) -> MutexGuard<'_, Inner> {
-    m.lock().unwrap_or_else(|p| p.into_inner())
-}
-
 /// The threaded driver: spawn it, then take revolutions with [`LidarDriver::next_scan`].
 pub struct LidarDriver {
-    shared: Arc<Shared>,
-    thread: Option<JoinHandle<()>>,
+    worker: Worker<Inner>,
     last_seq: u64,
 }
 
@@ -656,23 +600,12 @@ impl LidarDriver {
     /// Validates `config` and starts the driver thread (which connects in the background).
     pub fn spawn(config: LidarConfig) -> Result<LidarDriver, LidarError> {
         config.validate()?;
-        let shared = Arc::new(Shared {
-            inner: Mutex::new(Inner {
-                latest: Scan::default(),
-                seq: 0,
-                status: LidarStatus::default(),
-            }),
-            cv: Condvar::new(),
-            stop: AtomicBool::new(false),
-        });
-        let s2 = shared.clone();
-        let thread = std::thread::Builder::new()
-            .name("rplidar".into())
-            .spawn(move || run(config, &s2))
-            .map_err(|e| LidarError::io("starting the driver thread", &e))?;
+        let worker = Worker::spawn("rplidar", Inner::default(), move |shared| {
+            run(config, &shared)
+        })
+        .map_err(|e| SerialError::io("starting the driver thread", &e))?;
         Ok(LidarDriver {
-            shared,
-            thread: Some(thread),
+            worker,
             last_seq: 0,
         })
     }
@@ -681,7 +614,8 @@ impl LidarDriver {
     /// into `out` (no allocation).
     pub fn next_scan(&mut self, out: &mut Scan, timeout: Duration) -> Result<ScanMeta, LidarError> {
         let deadline = Instant::now() + timeout;
-        let mut g = lock(&self.shared.inner);
+        let shared = self.worker.shared();
+        let mut g = shared.lock();
         while g.seq == self.last_seq {
             if g.status.state == LinkState::Stopped {
                 return Err(LidarError::Stopped);
@@ -693,10 +627,7 @@ impl LidarDriver {
                     state: g.status.state,
                 });
             }
-            g = match self.shared.cv.wait_timeout(g, left) {
-                Ok((g, _)) => g,
-                Err(p) => p.into_inner().0,
-            };
+            g = shared.wait(g, left);
         }
         out.stamp_s = g.latest.stamp_s;
         out.points.clear();
@@ -713,16 +644,7 @@ impl LidarDriver {
 
     /// A snapshot of the driver's status.
     pub fn status(&self) -> LidarStatus {
-        lock(&self.shared.inner).status.clone()
-    }
-}
-
-impl Drop for LidarDriver {
-    fn drop(&mut self) {
-        self.shared.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
+        self.worker.shared().lock().status.clone()
     }
 }
 
@@ -730,34 +652,30 @@ fn secs(s: f64) -> Duration {
     Duration::from_secs_f64(s.max(0.0))
 }
 
-fn run(config: LidarConfig, shared: &Shared) {
-    let mut backoff = config.backoff_min_s;
+fn run(config: LidarConfig, shared: &Shared<Inner>) {
+    let mut backoff = Backoff::new(config.backoff_min_s, config.backoff_max_s);
     let mut totals = DecoderStats::default();
-    while !shared.stop.load(Ordering::Relaxed) {
-        lock(&shared.inner).status.state = LinkState::Connecting;
+    while !shared.stopping() {
+        shared.lock().status.state = LinkState::Connecting;
         let mut streamed = false;
         let result = session(&config, shared, &mut totals, &mut streamed);
-        if shared.stop.load(Ordering::Relaxed) {
+        if shared.stopping() {
             break;
         }
+        if streamed {
+            backoff.reset();
+        }
         if let Err(e) = result {
-            warn!(error = %e, backoff_s = backoff, "lidar link failed; reconnecting");
-            let mut g = lock(&shared.inner);
+            warn!(error = %e, backoff_s = backoff.delay_s(), "lidar link failed; reconnecting");
+            let mut g = shared.lock();
             g.status.failures += 1;
             g.status.last_error = Some(e);
             g.status.state = LinkState::Backoff;
         }
-        if streamed {
-            backoff = config.backoff_min_s;
-        }
-        let until = Instant::now() + secs(backoff);
-        while Instant::now() < until && !shared.stop.load(Ordering::Relaxed) {
-            std::thread::sleep(Duration::from_millis(10));
-        }
-        backoff = (backoff * 2.0).min(config.backoff_max_s);
+        backoff.wait(shared);
     }
-    lock(&shared.inner).status.state = LinkState::Stopped;
-    shared.cv.notify_all();
+    shared.lock().status.state = LinkState::Stopped;
+    shared.notify();
 }
 
 fn add_stats(a: &mut DecoderStats, b: &DecoderStats) {
@@ -828,7 +746,7 @@ impl Assembler {
 
 fn session(
     config: &LidarConfig,
-    shared: &Shared,
+    shared: &Shared<Inner>,
     totals: &mut DecoderStats,
     streamed: &mut bool,
 ) -> Result<(), LidarError> {
@@ -840,9 +758,9 @@ fn session(
     let result = stream(config, shared, &mut dev, streamed, totals);
     let s = dev.decoder_stats();
     add_stats(totals, &s);
-    lock(&shared.inner).status.decoder = *totals;
+    shared.lock().status.decoder = *totals;
     // Best effort: leave the device quiet and the motor off.
-    if shared.stop.load(Ordering::Relaxed) {
+    if shared.stopping() {
         let _ = dev.stop();
         let _ = dev.set_motor(config.motor, false);
     }
@@ -851,7 +769,7 @@ fn session(
 
 fn stream(
     config: &LidarConfig,
-    shared: &Shared,
+    shared: &Shared<Inner>,
     dev: &mut Rplidar,
     streamed: &mut bool,
     totals: &DecoderStats,
@@ -898,7 +816,7 @@ fn stream(
         "lidar scanning"
     );
     {
-        let mut g = lock(&shared.inner);
+        let mut g = shared.lock();
         g.status.connects += 1;
         g.status.info = Some(info);
         g.status.state = LinkState::Streaming;
@@ -925,7 +843,7 @@ fn stream(
     let mut prev_stamp: Option<f64> = None;
     let mut rate_hz = 0.0f64;
     let stall = secs(config.stall_timeout_s);
-    while !shared.stop.load(Ordering::Relaxed) {
+    while !shared.stopping() {
         let deadline = Instant::now() + Duration::from_millis(50);
         let mut got = false;
         let mut published = false;
@@ -968,11 +886,11 @@ fn stream(
             *streamed = true;
             let mut total = *totals;
             add_stats(&mut total, &dev.decoder_stats());
-            let mut g = lock(&shared.inner);
+            let mut g = shared.lock();
             g.status.decoder = total;
             g.status.rejected_points = asm.rejected;
             drop(g);
-            shared.cv.notify_all();
+            shared.notify();
         }
         let now = Instant::now();
         if got {
@@ -988,7 +906,7 @@ fn stream(
             let errors = current.errors() - window_errors_base;
             let mut total = *totals;
             add_stats(&mut total, &current);
-            let mut g = lock(&shared.inner);
+            let mut g = shared.lock();
             g.status.decoder = total;
             g.status.thread_cpu_s = thread_cpu_s();
             g.status.overflow_points = asm.overflow;
@@ -1008,7 +926,12 @@ fn stream(
 }
 
 /// Hands the finished revolution in `asm.cur` to the caller's side (a swap, no allocation).
-fn publish(shared: &Shared, asm: &mut Assembler, prev_stamp: &mut Option<f64>, rate_hz: &mut f64) {
+fn publish(
+    shared: &Shared<Inner>,
+    asm: &mut Assembler,
+    prev_stamp: &mut Option<f64>,
+    rate_hz: &mut f64,
+) {
     let stamp = asm.cur.stamp_s;
     if let Some(p) = *prev_stamp {
         let dt = stamp - p;
@@ -1023,7 +946,7 @@ fn publish(shared: &Shared, asm: &mut Assembler, prev_stamp: &mut Option<f64>, r
         }
     }
     *prev_stamp = Some(stamp);
-    let mut g = lock(&shared.inner);
+    let mut g = shared.lock();
     std::mem::swap(&mut g.latest, &mut asm.cur);
     g.seq += 1;
     g.status.revolutions = g.seq;

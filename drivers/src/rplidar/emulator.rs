@@ -8,9 +8,7 @@
 
 use std::io::{self, Read, Write};
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex, MutexGuard};
-use std::thread::JoinHandle;
+use std::sync::{Arc, MutexGuard};
 use std::time::{Duration, Instant};
 
 use rand::{Rng, SeedableRng};
@@ -23,7 +21,8 @@ use super::protocol::{
     FULL_TURN_Q6, Health, Request, SAMPLES_PER_CAPSULE, Sample, SampleRate, SendMode, ans,
     ccw_rad_to_q6_cw, conf, status, xor_checksum,
 };
-use crate::pty::{PtyDevice, is_hangup};
+use crate::pty::{Link, PtyDevice, is_hangup};
+use crate::worker::{Shared, Worker};
 
 /// Where the emulator's revolutions come from: fill `scan` (laser frame, counter-clockwise angles)
 /// with what the device sees at `stamp_s`.
@@ -141,15 +140,10 @@ struct Control {
 
 /// A running emulated RPLIDAR. Dropping it stops the thread and closes the pty.
 pub struct Emulator {
-    control: Arc<Mutex<Control>>,
-    stop: Arc<AtomicBool>,
-    thread: Option<JoinHandle<()>>,
-    link: Option<PathBuf>,
-}
-
-fn lock(c: &Mutex<Control>) -> MutexGuard<'_, Control> {
-    // A panic in the emulator thread must not take the tests' handle down with it.
-    c.lock().unwrap_or_else(|p| p.into_inner())
+    worker: Worker<Control>,
+    /// Removed after `worker` has stopped the thread (fields drop in order), so that a replug in
+    /// flight cannot put it back.
+    link: Link,
 }
 
 impl Emulator {
@@ -165,77 +159,61 @@ impl Emulator {
             ));
         }
         let pty = PtyDevice::open(config.link.as_deref(), POLL)?;
-        let control = Arc::new(Mutex::new(Control {
+        let link = Link::new(config.link.clone());
+        let control = Control {
             client_path: pty.client_path().to_path_buf(),
             health: Some(config.health),
             ..Control::default()
-        }));
-        let stop = Arc::new(AtomicBool::new(false));
-        let link = config.link.clone();
-        let mut device = Device::new(config, Box::new(source), pty, control.clone());
-        let stop2 = stop.clone();
-        let thread = std::thread::Builder::new()
-            .name("rplidar-emu".into())
-            .spawn(move || device.run(&stop2))?;
-        Ok(Emulator {
-            control,
-            stop,
-            thread: Some(thread),
-            link,
-        })
+        };
+        let worker = Worker::spawn("rplidar-emu", control, move |control| {
+            Device::new(config, Box::new(source), pty, control).run()
+        })?;
+        Ok(Emulator { worker, link })
+    }
+
+    fn control(&self) -> MutexGuard<'_, Control> {
+        self.worker.shared().lock()
     }
 
     /// The path a client should open: the symlink if configured, else the current pty.
     pub fn path(&self) -> PathBuf {
-        self.link.clone().unwrap_or_else(|| self.pty_path())
+        self.link.or_pty(|| self.pty_path())
     }
 
     /// The current pty (`/dev/pts/N`); it changes on every replug.
     pub fn pty_path(&self) -> PathBuf {
-        lock(&self.control).client_path.clone()
+        self.control().client_path.clone()
     }
 
     /// Replaces the injected faults.
     pub fn set_faults(&self, faults: Faults) {
-        lock(&self.control).faults = faults;
+        self.control().faults = faults;
     }
 
     /// Sets what GET_HEALTH answers (until the next RESET clears an error).
     pub fn set_health(&self, health: Health) {
-        lock(&self.control).health = Some(health);
+        self.control().health = Some(health);
     }
 
     /// Freezes the device for `duration`: it neither answers nor streams; samples due meanwhile are
     /// lost, as on a device that hiccups.
     pub fn stall(&self, duration: Duration) {
-        lock(&self.control).stall_until = Some(Instant::now() + duration);
+        self.control().stall_until = Some(Instant::now() + duration);
     }
 
     /// Emulates pulling the USB cable: the pty closes (clients read a hang-up) and the symlink goes.
     pub fn unplug(&self) {
-        lock(&self.control).unplugged = true;
+        self.control().unplugged = true;
     }
 
     /// Plugs the device back in: a new pty (new path), the symlink points at it again.
     pub fn replug(&self) {
-        lock(&self.control).unplugged = false;
+        self.control().unplugged = false;
     }
 
     /// Counters so far.
     pub fn stats(&self) -> EmulatorStats {
-        lock(&self.control).stats
-    }
-}
-
-impl Drop for Emulator {
-    fn drop(&mut self) {
-        self.stop.store(true, Ordering::Relaxed);
-        if let Some(t) = self.thread.take() {
-            let _ = t.join();
-        }
-        if let Some(link) = &self.link {
-            let _ = std::fs::remove_file(link);
-        }
+        self.control().stats
     }
 }
 
@@ -304,7 +282,7 @@ struct Device {
     config: EmulatorConfig,
     source: Box<dyn ScanSource>,
     pty: Option<PtyDevice>,
-    control: Arc<Mutex<Control>>,
+    control: Arc<Shared<Control>>,
     rng: ChaCha8Rng,
     parser: RequestParser,
     streaming: Streaming,
@@ -330,7 +308,7 @@ impl Device {
         config: EmulatorConfig,
         source: Box<dyn ScanSource>,
         pty: PtyDevice,
-        control: Arc<Mutex<Control>>,
+        control: Arc<Shared<Control>>,
     ) -> Device {
         Device {
             rng: ChaCha8Rng::seed_from_u64(config.seed),
@@ -358,9 +336,9 @@ impl Device {
         }
     }
 
-    fn run(&mut self, stop: &AtomicBool) {
+    fn run(&mut self) {
         let mut buf = [0u8; 512];
-        while !stop.load(Ordering::Relaxed) {
+        while !self.control.stopping() {
             if !self.handle_plug() {
                 std::thread::sleep(Duration::from_millis(5));
                 continue;
@@ -378,7 +356,7 @@ impl Device {
                         match self.parser.push(b) {
                             Some(Parsed::Request(r)) => self.handle(r),
                             Some(Parsed::Bad) => {
-                                lock(&self.control).stats.bad_requests += 1;
+                                self.control.lock().stats.bad_requests += 1;
                             }
                             None => {}
                         }
@@ -388,7 +366,7 @@ impl Device {
                 Err(e) if is_hangup(&e) => {
                     if self.streaming != Streaming::Idle {
                         debug!("client went away; stopping the scan");
-                        lock(&self.control).stats.hangups += 1;
+                        self.control.lock().stats.hangups += 1;
                     }
                     self.streaming = Streaming::Idle;
                     self.parser.pos = 0;
@@ -400,11 +378,11 @@ impl Device {
                     std::thread::sleep(Duration::from_millis(5));
                 }
             }
-            if let Some(t) = self.reset_at {
-                if Instant::now() >= t {
-                    self.reset_at = None;
-                    self.out.extend_from_slice(BANNER);
-                }
+            if let Some(t) = self.reset_at
+                && Instant::now() >= t
+            {
+                self.reset_at = None;
+                self.out.extend_from_slice(BANNER);
             }
             self.stream();
             self.flush();
@@ -413,7 +391,7 @@ impl Device {
 
     /// Applies unplug/replug requests; false while unplugged.
     fn handle_plug(&mut self) -> bool {
-        let unplugged = lock(&self.control).unplugged;
+        let unplugged = self.control.lock().unplugged;
         match (unplugged, self.pty.is_some()) {
             (true, true) => {
                 info!("emulated unplug");
@@ -423,14 +401,14 @@ impl Device {
                 if let Some(link) = &self.config.link {
                     let _ = std::fs::remove_file(link);
                 }
-                lock(&self.control).stats.unplugs += 1;
+                self.control.lock().stats.unplugs += 1;
                 false
             }
             (true, false) => false,
             (false, false) => match PtyDevice::open(self.config.link.as_deref(), POLL) {
                 Ok(pty) => {
                     info!(path = %pty.client_path().display(), "emulated replug");
-                    lock(&self.control).client_path = pty.client_path().to_path_buf();
+                    self.control.lock().client_path = pty.client_path().to_path_buf();
                     self.pty = Some(pty);
                     self.parser.pos = 0;
                     true
@@ -445,7 +423,7 @@ impl Device {
     }
 
     fn stalled(&mut self) -> bool {
-        let mut c = lock(&self.control);
+        let mut c = self.control.lock();
         match c.stall_until {
             Some(t) if Instant::now() < t => {
                 self.was_stalled = true;
@@ -485,13 +463,13 @@ impl Device {
 
     fn handle(&mut self, r: Request) {
         debug!(request = ?r, "request");
-        lock(&self.control).stats.requests += 1;
+        self.control.lock().stats.requests += 1;
         match r {
             Request::Stop => self.streaming = Streaming::Idle,
             Request::Reset => {
                 self.streaming = Streaming::Idle;
                 self.out.clear();
-                let mut c = lock(&self.control);
+                let mut c = self.control.lock();
                 if !self.config.error_survives_reset
                     && c.health.is_some_and(|h| h.status == status::ERROR)
                 {
@@ -508,7 +486,7 @@ impl Device {
                 self.respond(ans::DEVINFO, &b);
             }
             Request::GetHealth => {
-                let h = lock(&self.control).health.unwrap_or(self.config.health);
+                let h = self.control.lock().health.unwrap_or(self.config.health);
                 self.respond(ans::DEVHEALTH, &h.encode());
             }
             Request::GetSampleRate => {
@@ -523,7 +501,7 @@ impl Device {
                 // An A1 has no accessory board: the motor runs from DTR, no PWM support bit.
                 self.respond(ans::ACC_BOARD_FLAG, &0u32.to_le_bytes());
             }
-            Request::SetMotorPwm(pwm) => lock(&self.control).stats.motor_pwm = pwm,
+            Request::SetMotorPwm(pwm) => self.control.lock().stats.motor_pwm = pwm,
             Request::MotorSpeedRpm(_) | Request::Other { .. } => {}
             Request::Scan | Request::ForceScan => self.start(Streaming::Standard),
             Request::ExpressScan { working_mode, .. } => {
@@ -577,25 +555,21 @@ impl Device {
     }
 
     fn start(&mut self, mode: Streaming) {
-        if lock(&self.control)
+        if self
+            .control
+            .lock()
             .health
             .is_some_and(|h| h.status == status::ERROR)
         {
             // Protection stop: the device ignores scan requests until reset.
             return;
         }
-        let (len, ty, us) = match mode {
-            Streaming::Express => (
-                84,
-                ans::MEASUREMENT_CAPSULED,
-                self.config.express_us_per_sample,
+        let (d, us) = match mode {
+            Streaming::Express => (Descriptor::EXPRESS_SCAN, self.config.express_us_per_sample),
+            _ => (
+                Descriptor::STANDARD_SCAN,
+                self.config.standard_us_per_sample,
             ),
-            _ => (5, ans::MEASUREMENT, self.config.standard_us_per_sample),
-        };
-        let d = Descriptor {
-            len,
-            mode: SendMode::Loop,
-            data_type: ty,
         };
         self.out.extend_from_slice(&d.encode());
         self.streaming = mode;
@@ -605,7 +579,7 @@ impl Device {
         self.stream_t0 = Instant::now();
         self.sent = 0;
         self.grid_rev = None;
-        lock(&self.control).stats.scans += 1;
+        self.control.lock().stats.scans += 1;
     }
 
     /// Ranges (mm) and qualities of revolution `rev` on this stream's angle grid.
@@ -641,7 +615,7 @@ impl Device {
             self.grid.push(v);
         }
         self.grid_rev = Some(rev);
-        lock(&self.control).stats.revolutions += 1;
+        self.control.lock().stats.revolutions += 1;
     }
 
     fn grid_angle(&self, j: u64) -> u16 {
@@ -660,14 +634,14 @@ impl Device {
         let due = self.stream_t0.elapsed().as_micros() as u64 / self.us_per_sample;
         // Never queue more than a quarter revolution at once (after a stall the pacing restarts).
         let due = due.min(self.sent + self.samples_per_rev / 4 + 64);
-        let faults = lock(&self.control).faults;
+        let faults = self.control.lock().faults;
         match self.streaming {
             Streaming::Standard => {
                 while self.sent < due {
                     let i = self.sent;
                     let (mm, q) = self.sample_value(i);
                     let s = Sample {
-                        start: i % self.samples_per_rev == 0,
+                        start: i.is_multiple_of(self.samples_per_rev),
                         quality: q,
                         angle_q6: self.grid_angle(i),
                         distance_q2: mm.saturating_mul(4),
@@ -741,7 +715,7 @@ impl Device {
         };
         match pty.port().write(&self.out) {
             Ok(n) => {
-                lock(&self.control).stats.bytes_sent += n as u64;
+                self.control.lock().stats.bytes_sent += n as u64;
                 self.out.drain(..n);
             }
             Err(e) if e.kind() == io::ErrorKind::TimedOut => {

@@ -374,6 +374,20 @@ pub struct Descriptor {
 }
 
 impl Descriptor {
+    /// What opens a standard scan: 5-byte samples ([`ans::MEASUREMENT`]) until the next command.
+    pub const STANDARD_SCAN: Descriptor = Descriptor {
+        len: SAMPLE_LEN as u32,
+        mode: SendMode::Loop,
+        data_type: ans::MEASUREMENT,
+    };
+    /// What opens an express scan: 84-byte legacy capsules ([`ans::MEASUREMENT_CAPSULED`]) until
+    /// the next command.
+    pub const EXPRESS_SCAN: Descriptor = Descriptor {
+        len: CAPSULE_LEN as u32,
+        mode: SendMode::Loop,
+        data_type: ans::MEASUREMENT_CAPSULED,
+    };
+
     /// Descriptor on the wire.
     pub fn encode(&self) -> [u8; DESCRIPTOR_LEN] {
         let mode = match self.mode {
