@@ -217,21 +217,27 @@ fn run(config: &MotorConfig, shared: &Shared<Inner>) {
     let mut backoff = Backoff::new(config.backoff_min_s, config.backoff_max_s);
     let mut totals = FrameStats::default();
     while !shared.stopping() {
+        let connects = shared.lock().state.connects;
         let result = session(config, shared, &mut totals);
-        shared.lock().state.connected = false;
+        let worked = {
+            let mut g = shared.lock();
+            g.state.connected = false;
+            g.state.connects > connects
+        };
         if shared.stopping() {
             break;
         }
-        match result {
-            Ok(()) => backoff.reset(),
-            Err(e) => {
-                warn!(
-                    error = %e,
-                    backoff_s = backoff.delay_s(),
-                    "motor board link failed; reconnecting"
-                );
-                shared.lock().state.last_error = Some(e);
-            }
+        // After a link that worked (an unplug), reconnect at the shortest delay again.
+        if worked {
+            backoff.reset();
+        }
+        if let Err(e) = result {
+            warn!(
+                error = %e,
+                backoff_s = backoff.delay_s(),
+                "motor board link failed; reconnecting"
+            );
+            shared.lock().state.last_error = Some(e);
         }
         backoff.wait(shared);
     }
