@@ -99,6 +99,10 @@ pub struct DevicesConfig {
 pub struct PolicyConfig {
     /// ONNX file; empty selects the ORCA planner.
     pub model: String,
+    /// ORCA planner: every person is planned around with at least this radius.
+    pub orca_person_radius_m: f64,
+    /// ORCA planner: predicted positions of each person that are agents besides the current one.
+    pub orca_predicted_steps: u32,
 }
 
 /// Operating modes.
@@ -244,6 +248,14 @@ impl Config {
         range("rates.actuation_hz", q.actuation_hz, 1.0, 1000.0)?;
         range("rates.decision_dt_s", q.decision_dt_s, 0.01, 2.0)?;
         range("rates.scan_hz", q.scan_hz, 1.0, 50.0)?;
+        let p = &self.policy;
+        range("policy.orca_person_radius_m", p.orca_person_radius_m, 0.0, 2.0)?;
+        range(
+            "policy.orca_predicted_steps",
+            f64::from(p.orca_predicted_steps),
+            0.0,
+            sonic_models::predict::PRED_STEPS as f64,
+        )?;
         let m = &self.modes;
         crate::mode::initial_mode(&m.initial)?;
         range("modes.long_range_ahead_m", m.long_range_ahead_m, 0.5, 50.0)?;

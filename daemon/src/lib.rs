@@ -7,3 +7,4 @@ pub mod nodes;
 pub mod record;
 pub mod runtime;
 pub mod sim;
+pub mod stack;

@@ -199,8 +199,9 @@ impl PredictionCore {
 pub enum Planner {
     /// The exported SoNIC policy.
     Onnx(Box<OnnxPolicy>),
-    /// ORCA on the predicted people (each predicted position an agent, its radius grown by the
-    /// DtACI radius): the stand-in while no trained policy is configured.
+    /// ORCA on the predicted people (each person's current position and its first
+    /// `policy.orca_predicted_steps` predicted positions are agents, the predicted ones grown by
+    /// their DtACI radii): the stand-in while no trained policy is configured.
     Orca(Orca),
 }
 
@@ -215,6 +216,8 @@ pub struct DecisionCore {
     observation: Observation,
     max_speed_mps: f64,
     robot_radius_m: f64,
+    orca_person_radius_m: f64,
+    orca_predicted_steps: usize,
     dt_s: f64,
     epoch: u32,
     seq: u64,
@@ -236,6 +239,8 @@ impl DecisionCore {
             observation: Observation::default(),
             max_speed_mps: cfg.robot.max_speed_mps,
             robot_radius_m: cfg.robot.radius_m,
+            orca_person_radius_m: cfg.policy.orca_person_radius_m,
+            orca_predicted_steps: cfg.policy.orca_predicted_steps as usize,
             dt_s,
             epoch: 0,
             seq: 0,
@@ -339,7 +344,11 @@ impl DecisionCore {
                 }
             }
             Planner::Orca(orca) => {
-                let dt = self.dt_s;
+                let (dt, min_radius_m, steps) = (
+                    self.dt_s,
+                    self.orca_person_radius_m,
+                    self.orca_predicted_steps,
+                );
                 let agents = self
                     .predictions
                     .people
@@ -353,13 +362,18 @@ impl DecisionCore {
                         let now = Body {
                             pos: p.pos,
                             vel,
-                            radius_m: p.radius_m,
+                            radius_m: p.radius_m.max(min_radius_m),
                         };
-                        let ahead = p.future.iter().zip(r.radii_m).map(move |(f, u)| Body {
-                            pos: *f,
-                            vel,
-                            radius_m: p.radius_m + u.clamp(0.0, 1.0),
-                        });
+                        let ahead =
+                            p.future
+                                .iter()
+                                .zip(r.radii_m)
+                                .take(steps)
+                                .map(move |(f, u)| Body {
+                                    pos: *f,
+                                    vel,
+                                    radius_m: now.radius_m + u.clamp(0.0, 1.0),
+                                });
                         std::iter::once(now).chain(ahead)
                     });
                 let me = Decider {

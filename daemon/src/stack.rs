@@ -1,0 +1,313 @@
+//! The node cores in one thread, called in the order the nodes call them under `--sim` (scan ->
+//! perception -> prediction -> decision, then per control period supervisor verdict -> actuation),
+//! and the simulator that `--sim` puts around them, with no iceoryx2 in between: for the latency
+//! and memory benchmarks and the allocation test, which measure the cores themselves.
+
+use std::path::Path;
+
+use nalgebra::Vector2;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use sonic_ipc as ipc;
+use sonic_models::actuation::{ActuatorConfig, forward_kinematics};
+use sonic_sim::eval::episode_seed;
+use sonic_sim::lidar::{LaserPose, Lidar, LidarConfig, PersonShape};
+use sonic_sim::metrics::{EpisodeMetrics, EpisodeRecorder};
+use sonic_sim::world::{MAX_HUMANS, World, WorldConfig};
+
+use crate::config::{Config, PolicyConfig};
+use crate::nodes::{
+    ActuationCore, DecisionCore, PerceptionCore, Planner, PredictionCore, SupervisorCore, secs,
+};
+
+/// Every core and every message between them (the big ones boxed once, at construction).
+pub struct Stack {
+    /// Detect and track.
+    pub perception: PerceptionCore,
+    /// Predict and DtACI.
+    pub prediction: PredictionCore,
+    /// Observation and planner.
+    pub decision: DecisionCore,
+    /// Fault verdicts.
+    pub supervisor: SupervisorCore,
+    /// Limits and Mecanum kinematics.
+    pub actuation: ActuationCore,
+    /// The perception core's detections.
+    pub detections: Box<ipc::Detections>,
+    /// The perception core's tracks.
+    pub tracks: Box<ipc::Tracks>,
+    /// The prediction core's output.
+    pub predictions: Box<ipc::Predictions>,
+    /// The decision in force.
+    pub decided: ipc::Decision,
+}
+
+impl Stack {
+    /// The cores of `cfg` with `planner` deciding every `dt_s`.
+    pub fn new(cfg: &Config, planner: Planner, dt_s: f64) -> anyhow::Result<Self> {
+        Ok(Self {
+            perception: PerceptionCore::new(&cfg.perception)?,
+            prediction: PredictionCore::new(&cfg.perception)?,
+            decision: DecisionCore::new(cfg, planner, dt_s)?,
+            supervisor: SupervisorCore::new(cfg),
+            actuation: ActuationCore::new(cfg)?,
+            detections: Box::default(),
+            tracks: Box::default(),
+            predictions: Box::default(),
+            decided: ipc::Decision::default(),
+        })
+    }
+
+    /// An operator command, seen by the decision core and the supervisor.
+    pub fn command(&mut self, cmd: &ipc::Command, odom: &ipc::Odometry) {
+        self.decision.command(cmd, odom);
+        self.supervisor.on_command(cmd);
+    }
+
+    /// A scan with the odometry of its time: perception, prediction and the decision made from it.
+    pub fn scan(&mut self, scan: &ipc::Scan, odom: &ipc::Odometry) -> &ipc::Decision {
+        self.perceive(scan, odom);
+        self.predict();
+        self.decide(scan.header.stamp_ns, odom)
+    }
+
+    /// The perception core on a scan with the odometry of its time.
+    pub fn perceive(&mut self, scan: &ipc::Scan, odom: &ipc::Odometry) {
+        self.supervisor.on_scan(scan);
+        self.supervisor.on_odom(odom);
+        self.perception
+            .step(scan, odom, &mut self.detections, &mut self.tracks);
+        self.supervisor.on_tracks(&self.tracks);
+    }
+
+    /// The prediction core on the current tracks.
+    pub fn predict(&mut self) {
+        self.prediction.step(&self.tracks, &mut self.predictions);
+        self.supervisor.on_predictions(&self.predictions);
+    }
+
+    /// The decision core at `now_ns` on the current predictions.
+    pub fn decide(&mut self, now_ns: u64, odom: &ipc::Odometry) -> &ipc::Decision {
+        self.decided = self.decision.step(now_ns, &self.predictions, odom);
+        self.supervisor.on_decision(&self.decided);
+        &self.decided
+    }
+
+    /// One control period at `now_ns`: the supervisor's verdict and the wheel command under it.
+    pub fn control(&mut self, now_ns: u64, odom: &ipc::Odometry) -> ipc::WheelCommand {
+        self.supervisor.on_odom(odom);
+        let faults = self.supervisor.faults(now_ns);
+        self.actuation.tick(now_ns, &self.decided, faults, odom)
+    }
+}
+
+/// The embedded defaults' ORCA stack in the default world with its first episode started, and the
+/// decision core of the ONNX policy at `model` with the same goal, to decide on the same inputs
+/// (the ORCA stack drives: its scans are those of a robot crossing the crowd). What the
+/// benchmarks and the allocation test run.
+pub fn orca_with_onnx(model: &Path) -> anyhow::Result<(Stack, SimWorld, DecisionCore)> {
+    let cfg = Config::embedded()?;
+    let (planner, dt_s) = crate::runtime::planner(&cfg)?;
+    anyhow::ensure!(
+        matches!(planner, Planner::Orca(_)),
+        "the embedded defaults plan with ORCA"
+    );
+    let mut stack = Stack::new(&cfg, planner, dt_s)?;
+    let onnx_cfg = Config {
+        policy: PolicyConfig {
+            model: model.display().to_string(),
+            ..cfg.policy.clone()
+        },
+        ..cfg.clone()
+    };
+    let (onnx_planner, onnx_dt_s) = crate::runtime::planner(&onnx_cfg)?;
+    let mut onnx = DecisionCore::new(&onnx_cfg, onnx_planner, onnx_dt_s)?;
+    let mut sim = SimWorld::new(&WorldConfig::default(), &LidarConfig::default(), &cfg, 0)?;
+    start_episode(&mut stack, &mut sim);
+    onnx.command(&sim.goal_command(), &sim.odom());
+    Ok((stack, sim, onnx))
+}
+
+/// The simulator as `sonicd --sim` drives it, without iceoryx2: the world seen through the
+/// simulated LiDAR, the robot moved by the wheel commands (Mecanum forward kinematics, yaw 0),
+/// episodes drawn as `sonic-eval` draws them and run back to back. Allocates nothing per step.
+pub struct SimWorld {
+    world: World,
+    lidar: Lidar,
+    actuator: ActuatorConfig,
+    noise: ChaCha8Rng,
+    test_seed: u32,
+    episode: u32,
+    seed: u64,
+    ticks_per_step: u32,
+    tick_ns: u64,
+    now_ns: u64,
+    start: Vector2<f64>,
+    pos: Vector2<f64>,
+    vel: Vector2<f64>,
+    recorder: EpisodeRecorder,
+    shapes: heapless::Vec<PersonShape, MAX_HUMANS>,
+    sim_scan: sonic_models::Scan,
+    scan: Box<ipc::Scan>,
+}
+
+impl SimWorld {
+    /// The world of `world`, scanned by `lidar`, driven under `cfg`'s control rate and base;
+    /// episodes from `test_seed`.
+    pub fn new(
+        world: &WorldConfig,
+        lidar: &LidarConfig,
+        cfg: &Config,
+        test_seed: u32,
+    ) -> anyhow::Result<Self> {
+        let ticks_per_step = (world.dt_s * cfg.rates.actuation_hz).round().max(1.0) as u32;
+        Ok(Self {
+            world: World::new(world)?,
+            lidar: Lidar::new(lidar)?,
+            actuator: cfg.actuator(),
+            noise: ChaCha8Rng::seed_from_u64(0),
+            test_seed,
+            episode: 0,
+            seed: 0,
+            ticks_per_step,
+            tick_ns: (world.dt_s * 1e9) as u64 / u64::from(ticks_per_step),
+            now_ns: 0,
+            start: Vector2::zeros(),
+            pos: Vector2::zeros(),
+            vel: Vector2::zeros(),
+            recorder: EpisodeRecorder::default(),
+            shapes: heapless::Vec::new(),
+            sim_scan: sonic_models::Scan::default(),
+            scan: Box::default(),
+        })
+    }
+
+    /// Starts the next episode; returns the command that gives the decision its goal.
+    pub fn start_episode(&mut self) -> ipc::Command {
+        self.seed = episode_seed(self.test_seed, self.episode);
+        self.episode += 1;
+        self.world.reset(self.seed);
+        self.noise = ChaCha8Rng::seed_from_u64(self.seed ^ 0x5eed_1da5);
+        self.recorder = EpisodeRecorder::default();
+        self.start = self.world.robot().pos;
+        self.pos = self.start;
+        self.vel = Vector2::zeros();
+        self.goal_command()
+    }
+
+    /// The command that gives the decision the current episode's goal.
+    pub fn goal_command(&self) -> ipc::Command {
+        let goal = self.world.robot().goal;
+        ipc::Command {
+            header: self.header(),
+            kind: ipc::CommandKind::Goal as u32,
+            xy: [goal.x as f32, goal.y as f32],
+        }
+    }
+
+    /// The world.
+    pub fn world(&self) -> &World {
+        &self.world
+    }
+
+    /// Control periods per world step.
+    pub fn ticks_per_step(&self) -> u32 {
+        self.ticks_per_step
+    }
+
+    /// The simulated time.
+    pub fn now_ns(&self) -> u64 {
+        self.now_ns
+    }
+
+    /// A header stamped now, in the current episode's epoch.
+    fn header(&self) -> ipc::Header {
+        ipc::Header {
+            seq: 0,
+            stamp_ns: self.now_ns,
+            source_stamp_ns: self.now_ns,
+            epoch: self.episode,
+            reserved: 0,
+        }
+    }
+
+    /// The base's odometry now.
+    pub fn odom(&self) -> ipc::Odometry {
+        ipc::Odometry {
+            header: self.header(),
+            pos_m: [self.pos.x as f32, self.pos.y as f32],
+            vel_mps: [self.vel.x as f32, self.vel.y as f32],
+            ..Default::default()
+        }
+    }
+
+    /// The scan of the world from the robot at the start of the step.
+    pub fn scan(&mut self) -> &ipc::Scan {
+        self.world.person_shapes(&mut self.shapes);
+        let pose = LaserPose {
+            pos: self.pos,
+            yaw_rad: 0.0,
+        };
+        let stamp_s = secs(self.now_ns);
+        self.lidar.scan(
+            &pose,
+            &self.shapes,
+            &mut self.noise,
+            stamp_s,
+            &mut self.sim_scan,
+        );
+        self.scan.header = self.header();
+        self.scan.count = self.sim_scan.points.len() as u32;
+        for (d, p) in self.scan.points.iter_mut().zip(&self.sim_scan.points) {
+            *d = ipc::ScanPoint {
+                angle_rad: p.angle_rad,
+                range_m: p.range_m,
+                quality: u32::from(p.quality),
+            };
+        }
+        &self.scan
+    }
+
+    /// One control period of the base under `cmd`.
+    pub fn drive(&mut self, cmd: &ipc::WheelCommand) {
+        let twist = forward_kinematics(&self.actuator, &cmd.wheels_rad_s.map(f64::from));
+        self.vel = Vector2::new(twist.vx_mps, twist.vy_mps);
+        self.pos += self.vel * (self.tick_ns as f64 * 1e-9);
+        self.now_ns += self.tick_ns;
+    }
+
+    /// Ends the step: the humans move and the robot arrives where the base took it. Returns the
+    /// episode's metrics when it ended (then call [`Self::start_episode`]).
+    pub fn finish_step(&mut self) -> Option<EpisodeMetrics> {
+        let dt = self.world.config().dt_s;
+        let out = self.world.step((self.pos - self.start) / dt);
+        let moved = (self.world.robot().pos - self.start).norm();
+        self.start = self.world.robot().pos;
+        self.pos = self.start;
+        self.recorder
+            .record(self.seed, out.event, out.event_time_s, moved)
+    }
+}
+
+/// One world step through `stack`, as `sonicd --sim` runs it: scan, decision, the step's control
+/// periods. Starts the next episode after one ends and returns the ended one's metrics (the first
+/// episode is started by [`start_episode`]).
+pub fn step(stack: &mut Stack, sim: &mut SimWorld) -> Option<EpisodeMetrics> {
+    let odom = sim.odom();
+    stack.scan(sim.scan(), &odom);
+    for _ in 0..sim.ticks_per_step() {
+        let cmd = stack.control(sim.now_ns(), &sim.odom());
+        sim.drive(&cmd);
+    }
+    let done = sim.finish_step();
+    if done.is_some() {
+        start_episode(stack, sim);
+    }
+    done
+}
+
+/// Starts the simulator's next episode and gives `stack` its goal.
+pub fn start_episode(stack: &mut Stack, sim: &mut SimWorld) {
+    let goal = sim.start_episode();
+    stack.command(&goal, &sim.odom());
+}

@@ -1,0 +1,201 @@
+//! Heap allocations per tick after warm-up of the node cores, run as `sonicd --sim` runs them
+//! (`sonicd::stack`: simulated LiDAR scans of 20 people -> perception -> prediction -> decision ->
+//! supervisor -> actuation -> the base, episodes back to back), under a counting global allocator.
+//!
+//! `cargo test --release -p sonicd --test no_alloc -- --nocapture` prints the counts.
+
+use std::alloc::{GlobalAlloc, Layout, System};
+use std::cell::Cell;
+use std::path::{Path, PathBuf};
+
+use sonic_models::observation::Observation;
+use sonic_models::policy::{OnnxPolicy, PolicyInput, PolicyOutput};
+use sonicd::nodes::DecisionCore;
+use sonicd::stack::{SimWorld, Stack, orca_with_onnx, step};
+
+struct Counting;
+
+/// Allocations, bytes allocated and frees made by `f` on this thread.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+struct Counts {
+    allocs: usize,
+    bytes: usize,
+    frees: usize,
+}
+
+thread_local! {
+    // Per thread: tests run in parallel, and only the measuring thread's heap use counts.
+    static ARMED: Cell<bool> = const { Cell::new(false) };
+    static COUNTS: Cell<Counts> = const { Cell::new(Counts { allocs: 0, bytes: 0, frees: 0 }) };
+}
+
+fn note(allocs: usize, bytes: usize, frees: usize) {
+    if ARMED.try_with(Cell::get).unwrap_or(false) {
+        let _ = COUNTS.try_with(|c| {
+            let n = c.get();
+            c.set(Counts {
+                allocs: n.allocs + allocs,
+                bytes: n.bytes + bytes,
+                frees: n.frees + frees,
+            });
+        });
+    }
+}
+
+unsafe impl GlobalAlloc for Counting {
+    unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        note(1, layout.size(), 0);
+        unsafe { System.alloc(layout) }
+    }
+    unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
+        note(1, layout.size(), 0);
+        unsafe { System.alloc_zeroed(layout) }
+    }
+    unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
+        note(1, new_size, 0);
+        unsafe { System.realloc(ptr, layout, new_size) }
+    }
+    unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
+        note(0, 0, 1);
+        unsafe { System.dealloc(ptr, layout) }
+    }
+}
+
+#[global_allocator]
+static GLOBAL: Counting = Counting;
+
+fn counted<R>(f: impl FnOnce() -> R) -> (Counts, R) {
+    COUNTS.with(|c| c.set(Counts::default()));
+    ARMED.with(|a| a.set(true));
+    let r = f();
+    ARMED.with(|a| a.set(false));
+    (COUNTS.with(Cell::get), r)
+}
+
+const WARM_UP_STEPS: usize = 200;
+const STEPS: usize = 3000;
+
+/// The shipped policy.
+fn model_path() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/assets/sonic-compact-s42.onnx")
+}
+
+#[test]
+fn the_counter_sees_allocations_and_frees() {
+    let (n, ()) = counted(|| drop(Vec::<u64>::with_capacity(16)));
+    assert_eq!(
+        n,
+        Counts {
+            allocs: 1,
+            bytes: 128,
+            frees: 1
+        }
+    );
+}
+
+#[test]
+fn orca_stack_allocates_nothing_per_tick() {
+    let (mut stack, mut sim, _) = orca_with_onnx(&model_path()).unwrap();
+    for _ in 0..WARM_UP_STEPS {
+        step(&mut stack, &mut sim);
+    }
+    let (mut episodes, mut tracked) = (0, 0);
+    let (n, ()) = counted(|| {
+        for _ in 0..STEPS {
+            episodes += usize::from(step(&mut stack, &mut sim).is_some());
+            tracked += stack.tracks.count as usize;
+        }
+    });
+    println!(
+        "ORCA stack, {STEPS} steps ({} control periods, {episodes} episode starts, {:.1} people \
+         tracked per step): {n:?}",
+        STEPS * sim.ticks_per_step() as usize,
+        tracked as f64 / STEPS as f64
+    );
+    assert!(
+        episodes >= 10,
+        "episode ends and starts are in the window: {episodes}"
+    );
+    assert!(
+        tracked >= 5 * STEPS,
+        "the cores are doing real work: {tracked} tracks"
+    );
+    assert_eq!(
+        n,
+        Counts {
+            allocs: 0,
+            bytes: 0,
+            frees: 0
+        },
+        "heap use in {STEPS} steps"
+    );
+}
+
+/// One step of the ORCA stack, whose next episode's goal also goes to `onnx`; returns the
+/// odometry and the time of the step's scan.
+fn orca_step(
+    stack: &mut Stack,
+    sim: &mut SimWorld,
+    onnx: &mut DecisionCore,
+) -> (sonic_ipc::Odometry, u64) {
+    let (odom, now_ns) = (sim.odom(), sim.now_ns());
+    if step(stack, sim).is_some() {
+        onnx.command(&sim.goal_command(), &sim.odom());
+    }
+    (odom, now_ns)
+}
+
+/// The ONNX decision on the predictions the ORCA stack makes (ORCA drives, so the scans are those
+/// of a robot crossing the crowd). Everything but tract's plan run is on the ORCA stack's code
+/// path (observation builder included), checked above; tract allocates every op's output tensors
+/// and the two input tensors it takes by value, and frees them before the step returns.
+#[test]
+fn onnx_decision_allocates_only_inside_tract_and_frees_it_all() {
+    let (mut stack, mut sim, mut onnx) = orca_with_onnx(&model_path()).unwrap();
+    for _ in 0..WARM_UP_STEPS {
+        let (odom, now_ns) = orca_step(&mut stack, &mut sim, &mut onnx);
+        onnx.step(now_ns, &stack.predictions, &odom);
+    }
+    let mut per_tick = Vec::with_capacity(STEPS);
+    for _ in 0..STEPS {
+        let (odom, now_ns) = orca_step(&mut stack, &mut sim, &mut onnx);
+        let (n, d) = counted(|| onnx.step(now_ns, &stack.predictions, &odom));
+        assert_eq!(d.policy_ok, 1, "the policy ran");
+        per_tick.push(n);
+    }
+    let first = per_tick[0];
+    let mut kinds: Vec<(Counts, usize)> = Vec::new();
+    for n in &per_tick {
+        match kinds.iter_mut().find(|(k, _)| k == n) {
+            Some((_, c)) => *c += 1,
+            None => kinds.push((*n, 1)),
+        }
+    }
+    println!("ONNX decision, per tick over {STEPS} ticks: {kinds:?}");
+    assert!(
+        per_tick.iter().all(|n| *n == first),
+        "the same heap use every tick: {:?}",
+        per_tick.iter().find(|n| **n != first)
+    );
+    assert_eq!(
+        first.allocs, first.frees,
+        "everything allocated in a tick is freed in it"
+    );
+    // All of it is the policy stage's (tract's run and the two inputs it takes by value): the
+    // bare stage on an observation of its own allocates the same.
+    let mut policy = OnnxPolicy::load(&model_path()).unwrap();
+    let (obs, mut out) = (Observation::default(), PolicyOutput::default());
+    let input = PolicyInput {
+        observation: &obs,
+        episode_start: false,
+    };
+    for _ in 0..WARM_UP_STEPS {
+        policy.step(&input, &mut out).unwrap();
+    }
+    let (bare, result) = counted(|| policy.step(&input, &mut out));
+    result.unwrap();
+    assert_eq!(
+        bare, first,
+        "the decision core adds nothing to the policy stage"
+    );
+}
