@@ -145,6 +145,20 @@ pub struct RecorderConfig {
     pub max_file_mb: u64,
 }
 
+/// Realtime settings of the control threads ([`crate::rt`]); each refused one is a warning.
+#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[serde(deny_unknown_fields)]
+pub struct RealtimeConfig {
+    /// SCHED_FIFO priority (1-99); 0 leaves the threads SCHED_OTHER.
+    pub fifo_priority: u8,
+    /// `mlockall(MCL_CURRENT | MCL_FUTURE)`.
+    pub lock_memory: bool,
+    /// CPUs the control threads run on; empty: every CPU.
+    pub cpus: Vec<u16>,
+    /// Apply under `--sim` too.
+    pub in_sim: bool,
+}
+
 /// Everything sonicd reads at start.
 #[derive(Clone, Debug, Deserialize, PartialEq)]
 #[serde(deny_unknown_fields)]
@@ -165,6 +179,8 @@ pub struct Config {
     pub supervisor: SupervisorConfig,
     /// Recorder.
     pub recorder: RecorderConfig,
+    /// Realtime scheduling, memory locking, CPU affinity.
+    pub realtime: RealtimeConfig,
     /// Perception stages (defaults of `sonic-models`).
     #[serde(default)]
     pub perception: PerceptionConfig,
@@ -248,6 +264,14 @@ impl Config {
         range("rates.actuation_hz", q.actuation_hz, 1.0, 1000.0)?;
         range("rates.decision_dt_s", q.decision_dt_s, 0.01, 2.0)?;
         range("rates.scan_hz", q.scan_hz, 1.0, 50.0)?;
+        // A stop needs a period to be seen, one to reach the board and one of margin (see
+        // `actuator`).
+        range(
+            "robot.stop_within_s",
+            r.stop_within_s,
+            3.0 * self.actuation_period_s(),
+            2.0,
+        )?;
         let p = &self.policy;
         range("policy.orca_person_radius_m", p.orca_person_radius_m, 0.0, 2.0)?;
         range(
@@ -287,6 +311,20 @@ impl Config {
             1.0,
             1e6,
         )?;
+        range(
+            "realtime.fifo_priority",
+            f64::from(self.realtime.fifo_priority),
+            0.0,
+            99.0,
+        )?;
+        for &cpu in &self.realtime.cpus {
+            range(
+                "realtime.cpus",
+                f64::from(cpu),
+                0.0,
+                libc::CPU_SETSIZE as f64 - 1.0,
+            )?;
+        }
         self.actuator().validate().map_err(|e| ConfigError::Range {
             field: "base".into(),
             value: String::new(),
@@ -295,16 +333,25 @@ impl Config {
         Ok(())
     }
 
+    /// Age of the newest scan (from its stamp, the revolution's first point) beyond which it is
+    /// stale: `stale_scan_periods` after the revolution completed, one period after its stamp.
+    pub fn stale_scan_s(&self) -> f64 {
+        (self.supervisor.stale_scan_periods + 1.0) / self.rates.scan_hz
+    }
+
     /// Actuation period.
     pub fn actuation_period_s(&self) -> f64 {
         1.0 / self.rates.actuation_hz
     }
 
     /// The actuator stage's settings: the speed limit, and as its per-axis change limit the braking
-    /// step that reaches zero from full speed within `stop_within_s` (the comfort acceleration is
-    /// applied before it, see `nodes::actuation`).
+    /// step that gets zero to the board from full speed within `stop_within_s` of a fault (the
+    /// comfort acceleration is applied before it, see `nodes::actuation`). The budget holds one
+    /// control period for the supervisor to see the fault, the braking commands (the first sent
+    /// at once, the last one zero), one period for the motor driver's next send and one of margin
+    /// for scheduling and the serial line.
     pub fn actuator(&self) -> ActuatorConfig {
-        let periods = (self.robot.stop_within_s / self.actuation_period_s())
+        let periods = (self.robot.stop_within_s / self.actuation_period_s() - 2.0)
             .floor()
             .max(1.0);
         ActuatorConfig {
@@ -349,6 +396,12 @@ mod tests {
             ("[rates]\nactuation_hz = nan\n", "rates.actuation_hz"),
             ("[robot]\nwarp = 9\n", "warp"),
             ("[modes]\ninitial = \"dance\"\n", "modes.initial"),
+            ("[robot]\nstop_within_s = 0.05\n", "robot.stop_within_s"),
+            (
+                "[realtime]\nfifo_priority = 120\n",
+                "realtime.fifo_priority",
+            ),
+            ("[realtime]\ncpus = [0, 4096]\n", "realtime.cpus"),
             ("[robot]\nradius_m = \"big\"\n", "radius_m"),
             ("not toml at all [", "t"),
         ];
@@ -359,10 +412,22 @@ mod tests {
     }
 
     #[test]
-    fn a_stop_reaches_zero_within_the_configured_time() {
+    fn a_stop_reaches_the_board_within_the_configured_time() {
         let cfg = Config::embedded().unwrap();
         let a = cfg.actuator();
-        let periods = (cfg.robot.max_speed_mps / a.max_delta_mps).ceil();
-        assert!(periods * cfg.actuation_period_s() <= cfg.robot.stop_within_s + 1e-9);
+        // Braking commands from full speed, the last one zero.
+        let commands = (cfg.robot.max_speed_mps / a.max_delta_mps).ceil();
+        // A period to see the fault, the commands after the first, a period to the board, one of
+        // margin.
+        let ticks = 1.0 + (commands - 1.0) + 1.0 + 1.0;
+        assert!(ticks * cfg.actuation_period_s() <= cfg.robot.stop_within_s + 1e-9);
+    }
+
+    #[test]
+    fn a_scan_is_stale_only_after_its_successor_is_overdue() {
+        let cfg = Config::embedded().unwrap();
+        // Stamped at its first point, the newest revolution is up to two periods old just before
+        // the next one completes: that is normal running.
+        assert!(cfg.stale_scan_s() > 2.0 / cfg.rates.scan_hz);
     }
 }

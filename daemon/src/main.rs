@@ -17,7 +17,7 @@ use sonic_sim::metrics::{Summary, TABLE_HEADER, table_row};
 use sonic_sim::world::{Scenario, WorldConfig};
 use sonicd::config::Config;
 use sonicd::runtime::{self, Ctx, TopicOnly};
-use sonicd::sim::{self, SimOptions};
+use sonicd::sim::{self, BaseDevice, Devices, LidarDevice, SimOptions};
 
 /// The SoNIC navigation daemon.
 #[derive(Parser, Debug)]
@@ -47,6 +47,15 @@ struct Args {
     /// Simulation: the nodes run as separate `sonicd node NAME --sim` processes.
     #[arg(long)]
     external_nodes: bool,
+    /// Simulation: the scans go straight onto `sonic/scan` (simulated) or through the RPLIDAR
+    /// emulator over a pty to the lidar node's driver (emulated).
+    #[arg(long, value_enum, default_value_t)]
+    lidar: LidarDevice,
+    /// Simulation: the simulator integrates the wheel commands (kinematic), or the actuation node
+    /// drives the motor driver over a pty to the simulated ROSMASTER board, whose motion moves the
+    /// robot (pty; runs at wall-clock rate).
+    #[arg(long, value_enum, default_value_t)]
+    base: BaseDevice,
     #[command(subcommand)]
     command: Option<Cmd>,
 }
@@ -129,6 +138,8 @@ const NODES: [&str; 5] = [
 /// Every node as a thread, on the hardware; systemd hears READY once they are up and a watchdog
 /// ping while all of them run.
 fn run_robot(ctx: &Ctx) -> anyhow::Result<()> {
+    // Before any thread starts: the node threads inherit the scheduling and the CPU mask.
+    sonicd::rt::apply(&ctx.cfg.realtime);
     let threads = spawn_nodes(
         ctx,
         &[
@@ -158,19 +169,24 @@ type NodeThread = std::thread::JoinHandle<anyhow::Result<()>>;
 fn spawn_nodes(ctx: &Ctx, names: &[&'static str]) -> anyhow::Result<Vec<NodeThread>> {
     names
         .iter()
-        .map(|&name| {
-            let ctx = ctx.clone();
-            std::thread::Builder::new()
-                .name(name.into())
-                .spawn(move || {
-                    let r = run_node(&ctx, name);
-                    // One node down stops them all: the robot must not run on a partial pipeline.
-                    ctx.stop.store(true, Ordering::Relaxed);
-                    r
-                })
-                .map_err(anyhow::Error::from)
-        })
+        .map(|&name| spawn_node(ctx, name, move |ctx| run_node(ctx, name)))
         .collect()
+}
+
+fn spawn_node(
+    ctx: &Ctx,
+    name: &str,
+    node: impl FnOnce(&Ctx) -> anyhow::Result<()> + Send + 'static,
+) -> anyhow::Result<NodeThread> {
+    let ctx = ctx.clone();
+    Ok(std::thread::Builder::new()
+        .name(name.into())
+        .spawn(move || {
+            let r = node(&ctx);
+            // One node down stops them all: the robot must not run on a partial pipeline.
+            ctx.stop.store(true, Ordering::Relaxed);
+            r
+        })?)
 }
 
 fn join(threads: Vec<NodeThread>) -> anyhow::Result<()> {
@@ -196,7 +212,7 @@ fn run_node(ctx: &Ctx, name: &str) -> anyhow::Result<()> {
         // Under --sim the simulator reads `sonic/wheels`; on the robot the board gets them.
         "actuation" if ctx.sim => runtime::actuation(ctx, Some(&mut TopicOnly)),
         "actuation" => runtime::actuation(ctx, None),
-        "lidar" if !ctx.sim => runtime::lidar(ctx),
+        "lidar" if !ctx.sim => runtime::lidar(ctx, None),
         other => Err(sonicd::config::ConfigError::Range {
             field: "node".into(),
             value: other.into(),
@@ -218,16 +234,46 @@ fn run_sim(ctx: &Ctx, args: &Args) -> anyhow::Result<()> {
         episodes: args.episodes,
         seed: args.seed,
         realtime: args.realtime,
+        lidar_device: args.lidar,
+        base_device: args.base,
     };
-    let threads = if args.external_nodes {
-        Vec::new()
-    } else {
-        spawn_nodes(ctx, &NODES)?
-    };
+    if args.external_nodes && opts.base_device == BaseDevice::Pty {
+        anyhow::bail!(
+            "--base pty runs the actuation node in the simulator's process (it drives the \
+             board's pty): leave out --external-nodes"
+        );
+    }
+    if ctx.cfg.realtime.in_sim {
+        sonicd::rt::apply(&ctx.cfg.realtime);
+    }
+    let devices = Devices::open(&opts, &ctx.cfg)?;
+    let mut threads = Vec::new();
+    if !args.external_nodes {
+        // With the board on a pty, the actuation node drives it (below).
+        let internal: Vec<&str> = NODES
+            .into_iter()
+            .filter(|n| !(*n == "actuation" && devices.base.is_some()))
+            .collect();
+        threads = spawn_nodes(ctx, &internal)?;
+    }
+    if let Some(emulated) = &devices.lidar {
+        let mut feed = emulated.clone();
+        threads.push(spawn_node(ctx, "lidar", move |ctx| {
+            runtime::lidar(ctx, Some(&mut feed))
+        })?);
+    }
+    if let Some(base) = &devices.base {
+        let mut on_board = ctx.clone();
+        on_board.cfg.devices.motor = base.path().display().to_string();
+        threads.push(spawn_node(&on_board, "actuation", |ctx| {
+            runtime::actuation(ctx, None)
+        })?);
+    }
     let started = std::time::Instant::now();
     let result = sim::run(
         ctx,
         &opts,
+        &devices,
         |e| tracing::info!(outcome = ?e.outcome, time_s = e.time_s, "episode"),
     );
     ctx.stop.store(true, Ordering::Relaxed);
@@ -239,7 +285,7 @@ fn run_sim(ctx: &Ctx, args: &Args) -> anyhow::Result<()> {
     println!(
         "{}",
         table_row(
-            "sonicd (perception in the loop)",
+            &opts.stack_name(),
             opts.world.scenario.name(),
             &s,
             &Summary::default()

@@ -423,7 +423,7 @@ impl SupervisorCore {
         let ns = |s: f64| (s * 1e9) as u64;
         let s = &cfg.supervisor;
         Self {
-            stale_scan_ns: ns(s.stale_scan_periods / cfg.rates.scan_hz),
+            stale_scan_ns: ns(cfg.stale_scan_s()),
             stale_predictions_ns: ns(s.stale_predictions_s),
             stale_decision_ns: ns(s.stale_decision_s),
             motor_timeout_ns: ns(s.motor_timeout_s),

@@ -529,19 +529,37 @@ pub fn actuation(ctx: &Ctx, sink: Option<&mut dyn WheelSink>) -> anyhow::Result<
     })
 }
 
-/// The LiDAR node on the robot: revolutions from the RPLIDAR driver onto `sonic/scan`. The driver
-/// reconnects by itself; while it has nothing, no scan is published and the supervisor stops the
-/// robot for the stale scan.
-pub fn lidar(ctx: &Ctx) -> anyhow::Result<()> {
+/// Under `--sim --lidar emulated`, the emulated RPLIDAR that the simulator feeds
+/// ([`crate::sim::EmulatedLidar`]) and the world step each revolution shows.
+pub trait LidarFeed {
+    /// Driver settings for the emulated device.
+    fn driver_config(&self) -> sonic_drivers::rplidar::driver::LidarConfig;
+    /// The header of the world step revolution `meta.seq` shows, or None for a revolution the
+    /// device made while the world waited.
+    fn header(
+        &mut self,
+        meta: &sonic_drivers::rplidar::driver::ScanMeta,
+    ) -> anyhow::Result<Option<ipc::Header>>;
+}
+
+/// The LiDAR node: revolutions from the RPLIDAR driver onto `sonic/scan`, from the device at
+/// `devices.lidar` stamped on CLOCK_MONOTONIC, or (`feed`) from the emulator under `--sim`. The
+/// driver reconnects by itself; while it has nothing, no scan is published and the supervisor
+/// stops the robot for the stale scan.
+pub fn lidar(ctx: &Ctx, mut feed: Option<&mut dyn LidarFeed>) -> anyhow::Result<()> {
     use sonic_drivers::rplidar::driver::{LidarConfig, LidarDriver};
     let node = ctx.node(NodeId::Lidar)?;
     let (out, health) = (SCAN.outbox(&node)?, HEALTH.outbox(&node)?);
-    let port = PathBuf::from(&ctx.cfg.devices.lidar);
-    let mut driver = LidarDriver::spawn(LidarConfig {
-        port: port.clone(),
-        ..LidarConfig::default()
-    })
-    .with_context(|| format!("devices.lidar = {}", port.display()))?;
+    let config = match &feed {
+        Some(f) => f.driver_config(),
+        None => LidarConfig {
+            port: PathBuf::from(&ctx.cfg.devices.lidar),
+            ..LidarConfig::default()
+        },
+    };
+    let port = config.port.clone();
+    let mut driver = LidarDriver::spawn(config)
+        .with_context(|| format!("devices.lidar = {}", port.display()))?;
     announce(&health, NodeId::Lidar)?;
     let mut scan = sonic_models::Scan::default();
     let mut msg = Box::<ipc::Scan>::default();
@@ -551,13 +569,20 @@ pub fn lidar(ctx: &Ctx) -> anyhow::Result<()> {
             Ok(meta) => {
                 let start = Instant::now();
                 let stamp_ns = (scan.stamp_s * 1e9) as u64;
-                msg.header = ipc::Header {
-                    seq: meta.seq,
-                    stamp_ns,
-                    source_stamp_ns: stamp_ns,
-                    epoch: 0,
-                    reserved: 0,
+                let header = match feed.as_mut() {
+                    Some(f) => f.header(&meta)?,
+                    None => Some(ipc::Header {
+                        seq: meta.seq,
+                        stamp_ns,
+                        source_stamp_ns: stamp_ns,
+                        epoch: 0,
+                        reserved: 0,
+                    }),
                 };
+                let Some(header) = header else {
+                    continue;
+                };
+                msg.header = header;
                 msg.count = scan.points.len().min(ipc::MAX_SCAN_POINTS) as u32;
                 for (d, p) in msg.points.iter_mut().zip(&scan.points) {
                     *d = ipc::ScanPoint {
@@ -580,7 +605,8 @@ pub fn lidar(ctx: &Ctx) -> anyhow::Result<()> {
 /// its odometry onto `sonic/odom`.
 pub struct Board {
     driver: sonic_drivers::rosmaster::driver::MotorDriver,
-    odom: ipc::Outbox<ipc::Odometry>,
+    /// None under `--sim --base pty`, where the simulator publishes the world's odometry.
+    odom: Option<ipc::Outbox<ipc::Odometry>>,
     seq: u64,
 }
 
@@ -599,7 +625,11 @@ impl Board {
             .with_context(|| format!("devices.motor = {}", port.display()))?;
         Ok(Self {
             driver,
-            odom: ODOM.outbox(node)?,
+            odom: if ctx.sim {
+                None
+            } else {
+                Some(ODOM.outbox(node)?)
+            },
             seq: 0,
         })
     }
@@ -614,12 +644,15 @@ impl WheelSink for Board {
             .set_wheels(sonic_drivers::rosmaster::driver::WheelCommand {
                 radps: [fl, rl, fr, rr],
             });
+        let Some(odom) = &self.odom else {
+            return Ok(());
+        };
         let s = self.driver.state();
         if s.connected && s.reports > 0 {
             self.seq += 1;
             let stamp_ns = (s.stamp_s * 1e9) as u64;
             let (c, sn) = (s.yaw_rad.cos(), s.yaw_rad.sin());
-            self.odom.publish(&ipc::Odometry {
+            odom.publish(&ipc::Odometry {
                 header: ipc::Header {
                     seq: self.seq,
                     stamp_ns,

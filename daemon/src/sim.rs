@@ -5,12 +5,33 @@
 //! integrates with Mecanum forward kinematics), and finally steps the humans with the motion the
 //! base really made. Each wait is on the node's own output, so the run is deterministic and as
 //! fast as the nodes are.
+//!
+//! The devices can be put back on the byte path ([`Devices`]):
+//! - `--lidar emulated`: each step's scan is streamed by the RPLIDAR emulator over a real pty as
+//!   one standard-scan revolution, and the lidar node reads it with the real driver and decoder.
+//!   The world waits meanwhile, the device does not: revolutions it makes while no step is due
+//!   carry no returns and the lidar node drops them (it learns from the emulator which revolution
+//!   shows which step). Still lockstep and deterministic; the scans differ from the direct path
+//!   by what the wire does to them (millimetre ranges, 1/64 degree angles, quality at most 63,
+//!   the clockwise sweep). The device turns at about 50 revolutions per second, so a step takes
+//!   one to two revolutions of wall time.
+//! - `--base pty`: the actuation node drives the real motor driver over a pty to the simulated
+//!   ROSMASTER board, and the world's robot moves as that board's wheels did. The driver sends at
+//!   its own control rate and the board integrates in wall time, so this path runs at wall-clock
+//!   rate (`--realtime` implied) and is not deterministic: when within a period a command reaches
+//!   the board depends on thread timing, and with it the motion by a few millimetres per step.
 
+use std::collections::VecDeque;
+use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
+use anyhow::Context;
 use nalgebra::Vector2;
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
+use sonic_drivers::rosmaster::{MecanumGeometry, SimBase, SimBaseConfig};
+use sonic_drivers::rplidar::driver::{LidarConfig as DriverConfig, ScanMeta, ScanMode};
+use sonic_drivers::rplidar::{Emulator, EmulatorConfig};
 use sonic_ipc::services::*;
 use sonic_ipc::{self as ipc, Inbox, NodeId, Svc};
 use sonic_models::actuation::forward_kinematics;
@@ -19,8 +40,9 @@ use sonic_sim::lidar::{LaserPose, Lidar, LidarConfig};
 use sonic_sim::metrics::{EpisodeMetrics, EpisodeRecorder};
 use sonic_sim::world::{MAX_HUMANS, World, WorldConfig};
 
+use crate::config::Config;
 use crate::nodes::secs;
-use crate::runtime::Ctx;
+use crate::runtime::{Ctx, LidarFeed};
 
 /// How long the simulator waits for a node before it gives up.
 const NODE_TIMEOUT: Duration = Duration::from_secs(10);
@@ -38,6 +60,243 @@ pub struct SimOptions {
     pub seed: u32,
     /// Pace the simulation at wall-clock rate.
     pub realtime: bool,
+    /// Where the scans go.
+    pub lidar_device: LidarDevice,
+    /// What moves the robot.
+    pub base_device: BaseDevice,
+}
+
+impl SimOptions {
+    /// The metrics table's name for this stack.
+    pub fn stack_name(&self) -> String {
+        let mut name = String::from("sonicd (perception in the loop");
+        if self.lidar_device == LidarDevice::Emulated {
+            name += ", RPLIDAR emulator";
+        }
+        if self.base_device == BaseDevice::Pty {
+            name += ", ROSMASTER board on a pty";
+        }
+        name + ")"
+    }
+}
+
+/// How the world's scans reach the pipeline.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum LidarDevice {
+    /// The simulator publishes them on `sonic/scan`.
+    #[default]
+    Simulated,
+    /// Through the RPLIDAR emulator over a pty, read by the lidar node's driver.
+    Emulated,
+}
+
+/// What the wheel commands drive.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, clap::ValueEnum)]
+pub enum BaseDevice {
+    /// The simulator integrates `sonic/wheels` with Mecanum forward kinematics.
+    #[default]
+    Kinematic,
+    /// The motor driver over a pty to the simulated ROSMASTER board.
+    Pty,
+}
+
+/// Fastest revolution rate the emulator takes.
+const EMULATOR_MAX_RATE_HZ: f64 = 50.0;
+
+/// Revolutions the emulator has made, each with the world step it shows, oldest first.
+struct Feed {
+    /// The step whose scan (`next`) waits for the device's next revolution.
+    pending: Option<ipc::Header>,
+    /// That scan.
+    next: Box<sonic_models::Scan>,
+    /// The step each revolution shows (None: made while no step was due), from `first_seq` on.
+    shown: VecDeque<Option<ipc::Header>>,
+    /// Revolution number (the driver's, from 1) of `shown[0]`.
+    first_seq: u64,
+}
+
+/// Revolutions remembered for a lidar node that has not read them yet (10 s at 50 Hz).
+const MAX_SHOWN: usize = 500;
+
+fn lock(feed: &Mutex<Feed>) -> MutexGuard<'_, Feed> {
+    feed.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+/// The RPLIDAR emulator on a pty, streaming the scans the simulator hands it (`--lidar emulated`).
+#[derive(Clone)]
+pub struct EmulatedLidar {
+    emulator: Arc<Emulator>,
+    feed: Arc<Mutex<Feed>>,
+}
+
+impl EmulatedLidar {
+    /// An emulated A1 whose standard-scan revolution has one sample per beam of `laser`, on the
+    /// same bearings, so that every simulated beam crosses the wire once.
+    pub fn spawn(laser: &LidarConfig) -> anyhow::Result<Self> {
+        let beams = laser.beams;
+        anyhow::ensure!(
+            (32..=2048).contains(&beams),
+            "--lidar emulated streams one sample per beam: beams = {beams}, expected 32..2048"
+        );
+        let us_per_sample = (1e6 / (beams as f64 * EMULATOR_MAX_RATE_HZ)).ceil() as u16;
+        let feed = Arc::new(Mutex::new(Feed {
+            pending: None,
+            next: Box::default(),
+            shown: VecDeque::new(),
+            first_seq: 1,
+        }));
+        let source = {
+            let feed = feed.clone();
+            move |_: f64, scan: &mut sonic_models::Scan| {
+                let mut f = lock(&feed);
+                let step = f.pending.take();
+                if step.is_some() {
+                    scan.clone_from(&f.next);
+                }
+                if f.shown.len() == MAX_SHOWN {
+                    f.shown.pop_front();
+                    f.first_seq += 1;
+                }
+                f.shown.push_back(step);
+            }
+        };
+        let emulator = Emulator::spawn(
+            EmulatorConfig {
+                scan_rate_hz: 1e6 / (f64::from(us_per_sample) * beams as f64),
+                standard_us_per_sample: us_per_sample,
+                ..EmulatorConfig::default()
+            },
+            source,
+        )?;
+        Ok(Self {
+            emulator: Arc::new(emulator),
+            feed,
+        })
+    }
+
+    /// Hands the device `scan` (the world at `header`) for its next revolution.
+    fn post(&self, header: ipc::Header, scan: &sonic_models::Scan) {
+        let mut f = lock(&self.feed);
+        f.next.as_mut().clone_from(scan);
+        f.pending = Some(header);
+    }
+}
+
+impl LidarFeed for EmulatedLidar {
+    fn driver_config(&self) -> DriverConfig {
+        DriverConfig {
+            port: self.emulator.pty_path(),
+            mode: ScanMode::Standard,
+            ..DriverConfig::default()
+        }
+    }
+
+    fn header(&mut self, meta: &ScanMeta) -> anyhow::Result<Option<ipc::Header>> {
+        // Revolution n of the driver is the emulator's n-th of its only scan: a second scan start
+        // (the driver reconnected) would lose that correspondence.
+        let starts = self.emulator.stats().scans;
+        anyhow::ensure!(
+            starts == 1,
+            "the emulated LiDAR's scan was started {starts} times: which revolution shows which \
+             world step is lost"
+        );
+        let mut f = lock(&self.feed);
+        let mut shown = None;
+        while f.first_seq <= meta.seq {
+            let seq = f.first_seq;
+            let step = f
+                .shown
+                .pop_front()
+                .ok_or_else(|| anyhow::anyhow!("revolution {seq} was never filled"))?;
+            f.first_seq += 1;
+            if seq == meta.seq {
+                shown = step;
+            } else if let Some(h) = step {
+                anyhow::bail!(
+                    "the lidar node missed revolution {seq}, the world at {} ns",
+                    h.stamp_ns
+                );
+            }
+        }
+        Ok(shown)
+    }
+}
+
+/// A simulated ROSMASTER board built as `cfg` describes the base (geometry, wheel speed at full
+/// duty), so that the motor driver's duties move it as the actuation node meant.
+pub fn board_config(cfg: &Config) -> SimBaseConfig {
+    SimBaseConfig {
+        geometry: MecanumGeometry {
+            wheel_radius_m: cfg.base.wheel_radius_m,
+            half_wheelbase_m: cfg.base.half_wheelbase_m,
+            half_track_m: cfg.base.half_track_m,
+        },
+        max_wheel_speed_radps: cfg.base.max_wheel_radps,
+        ..SimBaseConfig::default()
+    }
+}
+
+/// The simulated devices on real ptys (`--lidar emulated`, `--base pty`).
+#[derive(Default)]
+pub struct Devices {
+    /// The RPLIDAR emulator; the simulator's lidar node reads it.
+    pub lidar: Option<EmulatedLidar>,
+    /// The simulated ROSMASTER board; the simulator's actuation node drives it.
+    pub base: Option<SimBase>,
+}
+
+impl Devices {
+    /// Starts the devices `opts` asks for, the board with the geometry and wheel scale of `cfg`.
+    pub fn open(opts: &SimOptions, cfg: &Config) -> anyhow::Result<Self> {
+        let lidar = match opts.lidar_device {
+            LidarDevice::Simulated => None,
+            LidarDevice::Emulated => {
+                Some(EmulatedLidar::spawn(&opts.lidar).context("starting the RPLIDAR emulator")?)
+            }
+        };
+        let base = match opts.base_device {
+            BaseDevice::Kinematic => None,
+            BaseDevice::Pty => Some(
+                SimBase::spawn(board_config(cfg))
+                    .context("starting the simulated ROSMASTER board")?,
+            ),
+        };
+        Ok(Self { lidar, base })
+    }
+}
+
+/// Where the simulator's scans go.
+enum ScanOut<'a> {
+    /// Straight onto `sonic/scan`.
+    Topic(Box<ipc::Outbox<ipc::Scan>>),
+    /// To the emulated device, whose revolutions the lidar node publishes.
+    Emulator(&'a EmulatedLidar),
+}
+
+/// Where the board has got to: its motion since the last look.
+struct BaseWatch<'a> {
+    base: &'a SimBase,
+    last: Vector2<f64>,
+}
+
+impl<'a> BaseWatch<'a> {
+    fn new(base: &'a SimBase) -> Self {
+        let mut w = Self {
+            base,
+            last: Vector2::zeros(),
+        };
+        w.moved();
+        w
+    }
+
+    /// The board's displacement (world frame: its yaw stays 0) since the last call.
+    fn moved(&mut self) -> Vector2<f64> {
+        let s = self.base.state();
+        let now = Vector2::new(s.x_m, s.y_m);
+        let d = now - self.last;
+        self.last = now;
+        d
+    }
 }
 
 /// Waits until `inbox` yields a message accepted by `want`, returning it.
@@ -102,19 +361,24 @@ pub fn wait_for_nodes(health: &Inbox<ipc::Health>) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Runs the episodes and returns their metrics.
+/// Runs the episodes on `devices` (started by [`Devices::open`] with the same `opts`, their nodes
+/// running) and returns their metrics.
 pub fn run(
     ctx: &Ctx,
     opts: &SimOptions,
+    devices: &Devices,
     mut on_episode: impl FnMut(&EpisodeMetrics),
 ) -> anyhow::Result<Vec<EpisodeMetrics>> {
     let node: iceoryx2::prelude::Node<Svc> = ipc::node("sonicd-sim", ctx.ipc_config.as_deref())?;
-    let (odom_out, scan_out, clock_out, cmd_out) = (
+    let (odom_out, clock_out, cmd_out) = (
         ODOM.outbox(&node)?,
-        SCAN.outbox(&node)?,
         CLOCK.outbox(&node)?,
         COMMAND.outbox(&node)?,
     );
+    let scan_out = match &devices.lidar {
+        None => ScanOut::Topic(Box::new(SCAN.outbox(&node)?)),
+        Some(emulated) => ScanOut::Emulator(emulated),
+    };
     let (decisions, wheels, health) = (
         DECISION.inbox(&node)?,
         WHEELS.inbox(&node)?,
@@ -135,6 +399,8 @@ pub fn run(
     let mut shapes = heapless::Vec::<_, MAX_HUMANS>::new();
     let mut results = Vec::with_capacity(opts.episodes as usize);
     let wall_start = Instant::now();
+    // The board moves in wall time: its runs keep the wall-clock rate.
+    let realtime = opts.realtime || devices.base.is_some();
 
     for k in 0..opts.episodes {
         let seed = episode_seed(opts.seed, k);
@@ -157,6 +423,8 @@ pub fn run(
         })?;
         let mut recorder = EpisodeRecorder::default();
         let mut vel = Vector2::zeros();
+        // What the board did between episodes is not the new episode's motion.
+        let mut board = devices.base.as_ref().map(BaseWatch::new);
         loop {
             let start = world.robot().pos;
             let mut pos = start;
@@ -176,16 +444,21 @@ pub fn run(
                 secs(now_ns),
                 &mut sim_scan,
             );
-            scan.header = header(seq, now_ns);
-            scan.count = sim_scan.points.len() as u32;
-            for (d, p) in scan.points.iter_mut().zip(&sim_scan.points) {
-                *d = ipc::ScanPoint {
-                    angle_rad: p.angle_rad,
-                    range_m: p.range_m,
-                    quality: u32::from(p.quality),
-                };
+            match &scan_out {
+                ScanOut::Topic(out) => {
+                    scan.header = header(seq, now_ns);
+                    scan.count = sim_scan.points.len() as u32;
+                    for (d, p) in scan.points.iter_mut().zip(&sim_scan.points) {
+                        *d = ipc::ScanPoint {
+                            angle_rad: p.angle_rad,
+                            range_m: p.range_m,
+                            quality: u32::from(p.quality),
+                        };
+                    }
+                    out.publish(&scan)?;
+                }
+                ScanOut::Emulator(emulated) => emulated.post(header(seq, now_ns), &sim_scan),
             }
-            scan_out.publish(&scan)?;
             let scan_ns = now_ns;
             wait_for(ctx, &decisions, "decision", |d| {
                 d.header.source_stamp_ns == scan_ns && d.header.epoch == epoch
@@ -199,17 +472,24 @@ pub fn run(
                 clock_out.publish(&header(seq, now_ns))?;
                 let tick = now_ns;
                 let cmd = wait_for(ctx, &wheels, "wheel command", |w| w.header.stamp_ns == tick)?;
-                let twist = forward_kinematics(&actuator, &cmd.wheels_rad_s.map(f64::from));
-                // The base's yaw stays 0 (no rotation is ever commanded): base frame = world frame.
-                vel = Vector2::new(twist.vx_mps, twist.vy_mps);
-                pos += vel * (tick_ns as f64 * 1e-9);
                 now_ns += tick_ns;
-                if opts.realtime {
+                if realtime {
                     let due = Duration::from_nanos(now_ns);
                     if let Some(wait) = due.checked_sub(wall_start.elapsed()) {
                         std::thread::sleep(wait);
                     }
                 }
+                let tick_s = tick_ns as f64 * 1e-9;
+                vel = match &mut board {
+                    Some(b) => b.moved() / tick_s,
+                    None => {
+                        let twist = forward_kinematics(&actuator, &cmd.wheels_rad_s.map(f64::from));
+                        // The base's yaw stays 0 (no rotation is ever commanded): base frame =
+                        // world frame.
+                        Vector2::new(twist.vx_mps, twist.vy_mps)
+                    }
+                };
+                pos += vel * tick_s;
             }
             let out = world.step((pos - start) / dt);
             let moved = (world.robot().pos - start).norm();
@@ -221,4 +501,95 @@ pub fn run(
         }
     }
     Ok(results)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use sonic_drivers::rplidar::LidarDriver;
+    use sonic_sim::lidar::PersonShape;
+
+    fn person(x: f64, y: f64) -> PersonShape {
+        PersonShape {
+            pos: Vector2::new(x, y),
+            vel: Vector2::zeros(),
+            radius_m: 0.3,
+            walked_m: 0.0,
+        }
+    }
+
+    /// The next revolution the lidar node would publish, with its header.
+    fn next_step(
+        driver: &mut LidarDriver,
+        feed: &mut EmulatedLidar,
+    ) -> (ipc::Header, sonic_models::Scan) {
+        let mut scan = sonic_models::Scan::default();
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while Instant::now() < deadline {
+            if let Ok(meta) = driver.next_scan(&mut scan, Duration::from_millis(100)) {
+                if let Some(h) = feed.header(&meta).unwrap() {
+                    return (h, scan);
+                }
+                assert!(
+                    scan.points.iter().all(|p| p.range_m == 0.0),
+                    "a dropped revolution had returns"
+                );
+            }
+        }
+        panic!("no step's revolution within 10 s");
+    }
+
+    #[test]
+    fn each_step_crosses_the_wire_once_as_one_revolution() {
+        let laser = LidarConfig::default();
+        let sim = Lidar::new(&laser).unwrap();
+        let mut emulated = EmulatedLidar::spawn(&laser).unwrap();
+        let mut driver = LidarDriver::spawn(emulated.driver_config()).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(1);
+        for (k, people) in [
+            [person(2.0, 0.5), person(-1.0, 3.0)],
+            [person(0.5, -2.0), person(4.0, 4.0)],
+        ]
+        .iter()
+        .enumerate()
+        {
+            let mut sent = sonic_models::Scan::default();
+            sim.scan(&LaserPose::default(), people, &mut rng, k as f64, &mut sent);
+            let header = ipc::Header {
+                seq: k as u64 + 7,
+                stamp_ns: k as u64 * 250_000_000,
+                source_stamp_ns: k as u64 * 250_000_000,
+                epoch: 1,
+                reserved: 0,
+            };
+            emulated.post(header, &sent);
+            let (got_header, got) = next_step(&mut driver, &mut emulated);
+            assert_eq!(got_header, header);
+            // One sample per beam, on the beam's bearing, the range to the millimetre.
+            assert_eq!(got.points.len(), sent.points.len());
+            let returns = sent
+                .points
+                .iter()
+                .filter(|p| p.range_m.is_finite() && p.range_m > 0.0);
+            assert!(returns.count() > 10);
+            for p in &got.points {
+                let beam = (f64::from(p.angle_rad) / (std::f64::consts::TAU / laser.beams as f64))
+                    .round() as usize
+                    % sent.points.len();
+                let s = sent.points[beam];
+                let d = f64::from(p.angle_rad) - s.angle_rad as f64;
+                assert!(
+                    d.rem_euclid(std::f64::consts::TAU)
+                        .min((-d).rem_euclid(std::f64::consts::TAU))
+                        < 1e-3
+                );
+                if s.range_m.is_finite() && s.range_m > 0.0 {
+                    assert!((p.range_m - s.range_m).abs() <= 0.0006, "{p:?} vs {s:?}");
+                    assert_eq!(p.quality, s.quality);
+                } else {
+                    assert_eq!((p.range_m, p.quality), (0.0, 0));
+                }
+            }
+        }
+    }
 }

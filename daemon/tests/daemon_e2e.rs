@@ -5,7 +5,7 @@
 //! running in parallel never see each other's services.
 
 use std::path::PathBuf;
-use std::process::{Child, Command, Stdio};
+use std::process::Command;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -15,46 +15,9 @@ use sonic_ipc::{self as ipc, Fault};
 use sonicd::config::Config;
 use sonicd::runtime::{self, Ctx, TopicOnly, monotonic_ns};
 
-const SONICD: &str = env!("CARGO_BIN_EXE_sonicd");
-const SONICCTL: &str = env!("CARGO_BIN_EXE_sonicctl");
+mod common;
 
-/// An iceoryx2 config of our own, with a private root path.
-fn private_ipc(tag: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("sonicd-e2e-{tag}-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).unwrap();
-    let shipped = std::fs::read_to_string(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/../config/iceoryx2.toml"
-    ))
-    .unwrap();
-    let text = shipped.replace(
-        "root-path = \"/tmp/iceoryx2/\"",
-        &format!("root-path = \"{}/iox/\"", dir.display()),
-    );
-    assert_ne!(text, shipped, "the shipped config's root-path line changed");
-    let path = dir.join("iceoryx2.toml");
-    std::fs::write(&path, text).unwrap();
-    path
-}
-
-fn metrics_line(stdout: &str) -> String {
-    stdout
-        .lines()
-        .find(|l| l.starts_with("| sonicd"))
-        .unwrap_or_else(|| panic!("no metrics row in {stdout}"))
-        .to_owned()
-}
-
-struct Killed(Vec<Child>);
-
-impl Drop for Killed {
-    fn drop(&mut self) {
-        for c in &mut self.0 {
-            let _ = c.kill();
-            let _ = c.wait();
-        }
-    }
-}
+use common::{SONICD, metrics_line, pipeline_processes, private_ipc, sonicctl};
 
 #[test]
 fn sim_as_threads_and_as_processes_gives_the_same_metrics() {
@@ -77,31 +40,7 @@ fn sim_as_threads_and_as_processes_gives_the_same_metrics() {
     let threads = metrics_line(&String::from_utf8_lossy(&out.stdout));
 
     let procs_ipc = private_ipc("procs");
-    let nodes = Killed(
-        [
-            "perception",
-            "prediction",
-            "decision",
-            "supervisor",
-            "actuation",
-        ]
-        .iter()
-        .map(|n| {
-            Command::new(SONICD)
-                .args([
-                    "node",
-                    n,
-                    "--sim",
-                    "--ipc-config",
-                    procs_ipc.to_str().unwrap(),
-                ])
-                .stdout(Stdio::null())
-                .stderr(Stdio::null())
-                .spawn()
-                .unwrap()
-        })
-        .collect(),
-    );
+    let nodes = pipeline_processes(&procs_ipc);
     let out = Command::new(SONICD)
         .args([
             "--sim",
@@ -129,22 +68,6 @@ fn ctx(ipc_config: PathBuf) -> Ctx {
         sim: false,
         stop: Arc::new(AtomicBool::new(false)),
     }
-}
-
-fn sonicctl(ipc: &PathBuf, args: &[&str]) -> (bool, String) {
-    let out = Command::new(SONICCTL)
-        .args(["--ipc-config", ipc.to_str().unwrap()])
-        .args(args)
-        .output()
-        .unwrap();
-    (
-        out.status.success(),
-        format!(
-            "{}{}",
-            String::from_utf8_lossy(&out.stdout),
-            String::from_utf8_lossy(&out.stderr)
-        ),
-    )
 }
 
 #[test]
@@ -278,9 +201,7 @@ fn time_to_stop(tag: &str, fault: &str) -> (Duration, u32) {
 fn a_silent_lidar_stops_the_wheels_within_two_scan_periods_and_100_ms() {
     let (took, faults) = time_to_stop("lidar", "lidar-stops");
     let cfg = Config::embedded().unwrap();
-    let allowed = Duration::from_secs_f64(
-        cfg.supervisor.stale_scan_periods / cfg.rates.scan_hz + cfg.robot.stop_within_s,
-    );
+    let allowed = Duration::from_secs_f64(cfg.stale_scan_s() + cfg.robot.stop_within_s);
     assert!(faults & Fault::StaleScan as u32 != 0, "faults {faults:#x}");
     // Generous slack for a loaded 2-core CI machine; the ramp itself is bounded by the config test.
     assert!(

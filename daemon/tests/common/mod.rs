@@ -1,0 +1,101 @@
+//! Helpers shared by the end-to-end tests (each test binary uses a subset of them).
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+
+/// The binaries under test.
+pub const SONICD: &str = env!("CARGO_BIN_EXE_sonicd");
+/// See [`SONICD`].
+pub const SONICCTL: &str = env!("CARGO_BIN_EXE_sonicctl");
+
+/// A temporary folder of this test process, `tag` telling the tests apart.
+pub fn temp_dir(tag: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("sonicd-e2e-{tag}-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+/// An iceoryx2 config of our own, with a private root path, so that tests running in parallel
+/// never see each other's services.
+pub fn private_ipc(tag: &str) -> PathBuf {
+    let dir = temp_dir(tag);
+    let shipped = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/../config/iceoryx2.toml"
+    ))
+    .unwrap();
+    let text = shipped.replace(
+        "root-path = \"/tmp/iceoryx2/\"",
+        &format!("root-path = \"{}/iox/\"", dir.display()),
+    );
+    assert_ne!(text, shipped, "the shipped config's root-path line changed");
+    let path = dir.join("iceoryx2.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// The metrics row `sonicd --sim` prints.
+pub fn metrics_line(stdout: &str) -> String {
+    stdout
+        .lines()
+        .find(|l| l.starts_with("| sonicd"))
+        .unwrap_or_else(|| panic!("no metrics row in {stdout}"))
+        .to_owned()
+}
+
+/// Child processes killed when the test ends, passed or not.
+pub struct Killed(pub Vec<Child>);
+
+impl Drop for Killed {
+    fn drop(&mut self) {
+        for c in &mut self.0 {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// `sonicd --sim ARGS` on the private iceoryx2 of `ipc`, in the background, its output discarded.
+pub fn spawn_sim(ipc: &Path, args: &[&str]) -> Child {
+    Command::new(SONICD)
+        .args(["--ipc-config", ipc.to_str().unwrap(), "--sim"])
+        .args(args)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap()
+}
+
+/// The pipeline's nodes as `sonicd node NAME --sim` processes, for `sonicd --sim --external-nodes`.
+pub fn pipeline_processes(ipc: &Path) -> Killed {
+    Killed(
+        [
+            "perception",
+            "prediction",
+            "decision",
+            "supervisor",
+            "actuation",
+        ]
+        .iter()
+        .map(|n| spawn_sim(ipc, &["node", n]))
+        .collect(),
+    )
+}
+
+/// Runs `sonicctl` against the daemon on `ipc`: whether it succeeded, and what it printed.
+pub fn sonicctl(ipc: &Path, args: &[&str]) -> (bool, String) {
+    let out = Command::new(SONICCTL)
+        .args(["--ipc-config", ipc.to_str().unwrap()])
+        .args(args)
+        .output()
+        .unwrap();
+    (
+        out.status.success(),
+        format!(
+            "{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        ),
+    )
+}

@@ -1,0 +1,67 @@
+//! `sonicd --sim` with the devices back on the byte path: the world's scans through the RPLIDAR
+//! emulator over a pty (`--lidar emulated`, still lockstep and deterministic), and the wheels on
+//! the simulated ROSMASTER board over a pty (`--base pty`, at wall-clock rate).
+
+mod common;
+
+use std::process::Command;
+
+use common::{SONICD, metrics_line, private_ipc};
+
+fn sim(tag: &str, extra: &[&str]) -> (String, String) {
+    let ipc = private_ipc(tag);
+    let out = Command::new(SONICD)
+        .args(["--sim", "--ipc-config", ipc.to_str().unwrap()])
+        .args(extra)
+        .env("NO_COLOR", "1")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "{stderr}");
+    (metrics_line(&String::from_utf8_lossy(&out.stdout)), stderr)
+}
+
+/// The PL column (mean path length, m) of a metrics row.
+fn path_length_m(row: &str) -> f64 {
+    let cell = row.split('|').nth(7).unwrap();
+    cell.split_whitespace().next().unwrap().parse().unwrap()
+}
+
+#[test]
+fn scans_through_the_emulated_rplidar_give_the_same_metrics_every_run() {
+    let args = ["--episodes", "2", "--lidar", "emulated"];
+    let (first, log) = sim("emulated-1", &args);
+    assert!(first.starts_with("| sonicd (perception in the loop, RPLIDAR emulator)"));
+    assert!(
+        log.contains("lidar scanning"),
+        "the driver never scanned:\n{log}"
+    );
+    let (second, _) = sim("emulated-2", &args);
+    assert_eq!(first, second);
+}
+
+#[test]
+fn the_board_on_a_pty_moves_the_robot() {
+    let (row, log) = sim(
+        "board-pty",
+        &["--episodes", "1", "--lidar", "emulated", "--base", "pty"],
+    );
+    assert!(row.contains("ROSMASTER board on a pty"), "{row}");
+    assert!(log.contains("motor board connected"), "{log}");
+    assert!(path_length_m(&row) > 1.0, "{row}");
+}
+
+#[test]
+fn the_board_on_a_pty_needs_the_actuation_node_in_the_simulator() {
+    let ipc = private_ipc("board-external");
+    let out = Command::new(SONICD)
+        .args(["--sim", "--base", "pty", "--external-nodes"])
+        .args(["--ipc-config", ipc.to_str().unwrap()])
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success() && stderr.contains("--external-nodes"),
+        "{stderr}"
+    );
+}
