@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use sonic_models::actuation::ActuatorConfig;
 use sonic_models::pipeline::PerceptionConfig;
 
@@ -42,7 +42,7 @@ pub enum ConfigError {
 }
 
 /// Robot geometry and limits.
-#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct RobotConfig {
     /// Robot radius.
@@ -58,7 +58,7 @@ pub struct RobotConfig {
 }
 
 /// Mecanum base geometry.
-#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct BaseConfig {
     /// Wheel radius.
@@ -72,7 +72,7 @@ pub struct BaseConfig {
 }
 
 /// Loop rates.
-#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct RatesConfig {
     /// Actuation rate.
@@ -84,7 +84,7 @@ pub struct RatesConfig {
 }
 
 /// Serial devices.
-#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct DevicesConfig {
     /// RPLIDAR serial port.
@@ -94,7 +94,7 @@ pub struct DevicesConfig {
 }
 
 /// The policy.
-#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct PolicyConfig {
     /// ONNX file; empty selects the ORCA planner.
@@ -106,7 +106,7 @@ pub struct PolicyConfig {
 }
 
 /// Operating modes.
-#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct ModesConfig {
     /// Mode at start-up.
@@ -118,7 +118,7 @@ pub struct ModesConfig {
 }
 
 /// Supervisor thresholds.
-#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct SupervisorConfig {
     /// Scan staleness, in scan periods.
@@ -134,7 +134,7 @@ pub struct SupervisorConfig {
 }
 
 /// The mcap recorder.
-#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct RecorderConfig {
     /// Record at all.
@@ -146,7 +146,7 @@ pub struct RecorderConfig {
 }
 
 /// Realtime settings of the control threads ([`crate::rt`]); each refused one is a warning.
-#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct RealtimeConfig {
     /// SCHED_FIFO priority (1-99); 0 leaves the threads SCHED_OTHER.
@@ -160,7 +160,7 @@ pub struct RealtimeConfig {
 }
 
 /// Everything sonicd reads at start.
-#[derive(Clone, Debug, Deserialize, PartialEq)]
+#[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct Config {
     /// Robot.
@@ -193,8 +193,9 @@ fn parse(origin: &str, text: &str) -> Result<toml::Table, ConfigError> {
     })
 }
 
-/// Overlays `over` onto `base`, table by table.
-fn merge(base: &mut toml::Table, over: toml::Table) {
+/// Overlays `over` onto `base`, table by table (how a config file overrides the defaults, and
+/// how `sonicd replay --config` overrides a recorded config).
+pub fn merge(base: &mut toml::Table, over: toml::Table) {
     for (key, value) in over {
         match (base.get_mut(&key), value) {
             (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
@@ -245,6 +246,13 @@ impl Config {
         let cfg: Config = toml::from_str(&merged).map_err(|e| parse_err(e.to_string()))?;
         cfg.validate()?;
         Ok(cfg)
+    }
+
+    /// Every value as TOML: `Config::from_overrides(origin, &cfg.to_toml())` gives `cfg` back
+    /// whatever the embedded defaults are (the recorder stores it for replay).
+    /// Fails only for an integer beyond TOML's 64-bit signed range.
+    pub fn to_toml(&self) -> Result<String, toml::ser::Error> {
+        toml::to_string(self)
     }
 
     /// Checks every value's range.

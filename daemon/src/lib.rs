@@ -5,6 +5,7 @@ pub mod config;
 pub mod mode;
 pub mod nodes;
 pub mod record;
+pub mod replay;
 pub mod rt;
 pub mod runtime;
 pub mod sim;

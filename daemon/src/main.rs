@@ -5,7 +5,7 @@
 //! - `sonicd node NAME`: one node as a process of its own, over the same iceoryx2 services.
 //! - `sonicd check-config`: validates the configuration and the model, then exits.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -56,16 +56,29 @@ struct Args {
     /// robot (pty; runs at wall-clock rate).
     #[arg(long, value_enum, default_value_t)]
     base: BaseDevice,
+    /// Record every topic to mcap, into this folder (the file named after the start time) or this
+    /// file (`NAME.mcap`). Under --sim nothing is recorded without it (with --external-nodes, give
+    /// it to the simulator too: it then waits for `sonicd node recorder`); on the robot it records
+    /// here instead of `recorder.dir`, even with `recorder.enabled = false`.
+    #[arg(long, global = true)]
+    record: Option<PathBuf>,
     #[command(subcommand)]
     command: Option<Cmd>,
 }
 
 #[derive(Subcommand, Debug)]
 enum Cmd {
-    /// Run one node (lidar, perception, prediction, decision, supervisor, actuation).
+    /// Run one node (lidar, perception, prediction, decision, supervisor, actuation, recorder).
     Node {
         /// Node name.
         name: String,
+    },
+    /// Re-run the pipeline on a `--sim` recording's scans, odometry, commands and clock, and
+    /// compare every output with the recorded one (exit 0 when all are bit-identical, 1 when not).
+    /// The recorded config is used; `--config FILE` overrides parts of it.
+    Replay {
+        /// The recording's first file (the rotated `NAME-0001.mcap`, ... follow on their own).
+        log: PathBuf,
     },
     /// Check the configuration and the model, then exit.
     CheckConfig,
@@ -82,9 +95,11 @@ fn main() -> ExitCode {
     match run(&args) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
-            eprintln!("sonicd: {e:#}");
+            eprintln!("sonicd: {}", causes(&e));
             let bad_input = e.downcast_ref::<sonicd::config::ConfigError>().is_some()
-                || e.downcast_ref::<sonic_sim::ConfigError>().is_some();
+                || e.downcast_ref::<sonic_sim::ConfigError>().is_some()
+                || e.downcast_ref::<sonicd::replay::ReplayError>().is_some()
+                || e.downcast_ref::<sonicd::record::ReadError>().is_some();
             if bad_input {
                 ExitCode::from(2)
             } else {
@@ -92,6 +107,21 @@ fn main() -> ExitCode {
             }
         }
     }
+}
+
+/// The error and its causes, each left out where the message before already ends with it (the
+/// library errors that print their source themselves).
+fn causes(e: &anyhow::Error) -> String {
+    let mut out = String::new();
+    for cause in e.chain().map(ToString::to_string) {
+        if !out.ends_with(&cause) {
+            if !out.is_empty() {
+                out.push_str(": ");
+            }
+            out.push_str(&cause);
+        }
+    }
+    out
 }
 
 fn load_config(args: &Args) -> anyhow::Result<Config> {
@@ -102,7 +132,15 @@ fn load_config(args: &Args) -> anyhow::Result<Config> {
 }
 
 fn run(args: &Args) -> anyhow::Result<()> {
-    let cfg = load_config(args)?;
+    let mut cfg = load_config(args)?;
+    match &args.record {
+        Some(path) => {
+            cfg.recorder.enabled = true;
+            cfg.recorder.dir = path.clone();
+        }
+        None if args.sim => cfg.recorder.enabled = false,
+        None => {}
+    }
     let ctx = Ctx {
         cfg,
         ipc_config: args.ipc_config.clone(),
@@ -112,9 +150,21 @@ fn run(args: &Args) -> anyhow::Result<()> {
     match &args.command {
         Some(Cmd::CheckConfig) => check_config(&ctx),
         Some(Cmd::Node { name }) => run_node(&ctx, name),
+        Some(Cmd::Replay { log }) => replay(log, args.config.as_deref()),
         None if args.sim => run_sim(&ctx, args),
         None => run_robot(&ctx),
     }
+}
+
+fn replay(log: &Path, overrides: Option<&Path>) -> anyhow::Result<()> {
+    let report = sonicd::replay::replay(log, overrides)?;
+    print!("{report}");
+    anyhow::ensure!(
+        report.identical(),
+        "the replay of {} diverged from the recording",
+        log.display()
+    );
+    Ok(())
 }
 
 fn check_config(ctx: &Ctx) -> anyhow::Result<()> {
@@ -142,14 +192,17 @@ fn run_robot(ctx: &Ctx) -> anyhow::Result<()> {
     sonicd::rt::apply(&ctx.cfg.realtime);
     let threads = spawn_nodes(
         ctx,
-        &[
-            "lidar",
-            "perception",
-            "prediction",
-            "decision",
-            "supervisor",
-            "actuation",
-        ],
+        &with_recorder(
+            ctx,
+            &[
+                "lidar",
+                "perception",
+                "prediction",
+                "decision",
+                "supervisor",
+                "actuation",
+            ],
+        ),
     )?;
     let _ = sd_notify::notify(&[
         sd_notify::NotifyState::Ready,
@@ -165,6 +218,12 @@ fn run_robot(ctx: &Ctx) -> anyhow::Result<()> {
 }
 
 type NodeThread = std::thread::JoinHandle<anyhow::Result<()>>;
+
+/// `names`, and the recorder when recording is on.
+fn with_recorder(ctx: &Ctx, names: &[&'static str]) -> Vec<&'static str> {
+    let recorder = ctx.cfg.recorder.enabled.then_some("recorder");
+    names.iter().copied().chain(recorder).collect()
+}
 
 fn spawn_nodes(ctx: &Ctx, names: &[&'static str]) -> anyhow::Result<Vec<NodeThread>> {
     names
@@ -212,11 +271,15 @@ fn run_node(ctx: &Ctx, name: &str) -> anyhow::Result<()> {
         // Under --sim the simulator reads `sonic/wheels`; on the robot the board gets them.
         "actuation" if ctx.sim => runtime::actuation(ctx, Some(&mut TopicOnly)),
         "actuation" => runtime::actuation(ctx, None),
+        "recorder" => runtime::recorder(ctx),
         "lidar" if !ctx.sim => runtime::lidar(ctx, None),
         other => Err(sonicd::config::ConfigError::Range {
             field: "node".into(),
             value: other.into(),
-            expected: format!("lidar (not under --sim) or one of {}", NODES.join(", ")),
+            expected: format!(
+                "lidar (not under --sim), recorder or one of {}",
+                NODES.join(", ")
+            ),
         }
         .into()),
     }
@@ -250,7 +313,7 @@ fn run_sim(ctx: &Ctx, args: &Args) -> anyhow::Result<()> {
     let mut threads = Vec::new();
     if !args.external_nodes {
         // With the board on a pty, the actuation node drives it (below).
-        let internal: Vec<&str> = NODES
+        let internal: Vec<&str> = with_recorder(ctx, &NODES)
             .into_iter()
             .filter(|n| !(*n == "actuation" && devices.base.is_some()))
             .collect();

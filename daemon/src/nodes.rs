@@ -410,6 +410,9 @@ pub struct SupervisorCore {
     too_close: bool,
     estop: bool,
     robot: Vector2<f64>,
+    mode: u32,
+    people: u32,
+    seq: u64,
 }
 
 /// Time elapsed from `then` to `now`; data never seen counts as infinitely old.
@@ -436,6 +439,9 @@ impl SupervisorCore {
             too_close: false,
             estop: false,
             robot: Vector2::zeros(),
+            mode: 0,
+            people: 0,
+            seq: 0,
         }
     }
 
@@ -453,10 +459,14 @@ impl SupervisorCore {
     /// Tracks arrived: is anybody inside the robot's radius plus the margin?
     pub fn on_tracks(&mut self, tracks: &ipc::Tracks) {
         let robot = self.robot;
-        self.too_close = tracks.items[..(tracks.count as usize).min(ipc::MAX_PEOPLE)]
-            .iter()
-            .filter(|t| t.reported != 0)
+        let reported = || {
+            tracks.items[..(tracks.count as usize).min(ipc::MAX_PEOPLE)]
+                .iter()
+                .filter(|t| t.reported != 0)
+        };
+        self.too_close = reported()
             .any(|t| (v2(t.pos_m) - robot).norm() - f64::from(t.radius_m) < self.too_close_m);
+        self.people = reported().count() as u32;
     }
 
     /// Predictions arrived.
@@ -468,6 +478,7 @@ impl SupervisorCore {
     pub fn on_decision(&mut self, d: &ipc::Decision) {
         self.last_decision_ns = Some(d.header.stamp_ns);
         self.bad_policy = d.policy_ok == 0;
+        self.mode = d.mode;
     }
 
     /// An operator command: estop latches until reset.
@@ -506,6 +517,24 @@ impl SupervisorCore {
         .into_iter()
         .filter(|(_, on)| *on)
         .fold(0, |bits, (f, _)| bits | f as u32)
+    }
+
+    /// The verdict for the control period of `tick` (a simulated clock tick, or a header stamped
+    /// with the supervisor's own clock): the faults at its time, with the mode of the last
+    /// decision and the people reported in the last tracks. Its `seq` counts the verdicts.
+    pub fn verdict(&mut self, tick: &ipc::Header) -> ipc::Health {
+        self.seq += 1;
+        ipc::Health {
+            header: ipc::Header {
+                seq: self.seq,
+                ..*tick
+            },
+            node: ipc::NodeId::Supervisor as u32,
+            mode: self.mode,
+            faults: self.faults(tick.stamp_ns),
+            people: self.people,
+            ..ipc::Health::default()
+        }
     }
 }
 

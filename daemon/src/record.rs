@@ -22,6 +22,7 @@
 
 pub mod codec;
 pub mod foxglove;
+pub mod node;
 mod reader;
 
 use std::any::Any;
@@ -31,13 +32,15 @@ use std::io::{self, BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex, MutexGuard, PoisonError};
 
-use mcap::records::MessageHeader;
+use mcap::records::{MessageHeader, Metadata};
 use mcap::{Compression, McapError, WriteOptions};
 use serde::Deserialize;
 
 pub use codec::{DecodeError, Kind, LoggedMessage, RAW_ENCODING, RAW_SCHEMA_ENCODING, Record};
 pub use foxglove::LogLevel;
-pub use reader::{LogReader, ReadError, RecoverError, Recovered, log_files, read_log, recover};
+pub use reader::{
+    LogReader, ReadError, RecoverError, Recovered, log_files, read_log, read_metadata, recover,
+};
 
 use sonic_ipc::{Decision, Detections, Odometry, Predictions, Scan, Tracks};
 
@@ -259,6 +262,8 @@ pub struct Recorder {
     log_seq: u64,
     /// Where the robot is, for drawing the decision from it.
     robot_m: [f32; 2],
+    /// Metadata records every file of the recording carries.
+    metadata: Vec<Metadata>,
 }
 
 const FOX_SCAN: usize = 0;
@@ -296,6 +301,7 @@ impl Recorder {
             json_extra: Vec::with_capacity(256),
             log_seq: 0,
             robot_m: [0.0; 2],
+            metadata: Vec::new(),
         };
         rec.open_next()?;
         Ok(rec)
@@ -384,6 +390,11 @@ impl Recorder {
                     .map_err(mcap_err("adding the channel", ch.topic))?;
             }
         }
+        for m in &self.metadata {
+            writer
+                .write_metadata(m)
+                .map_err(mcap_err("writing the metadata", "-"))?;
+        }
         tracing::debug!(path = %path.display(), "recording");
         self.file = Some(OpenFile {
             path,
@@ -393,6 +404,32 @@ impl Recorder {
             flushed_at: 0,
             flushed_log_ns: None,
         });
+        Ok(())
+    }
+
+    /// Adds a metadata record (`name` and its key-value pairs) to the file being written and to
+    /// every file rotation opens after it, so that each file of a recording describes its run.
+    /// Added before the first message, it lies at the start of the file, where
+    /// [`read_metadata`] finds it at once.
+    pub fn add_metadata(
+        &mut self,
+        name: &str,
+        entries: BTreeMap<String, String>,
+    ) -> Result<(), RecordError> {
+        let m = Metadata {
+            name: name.to_owned(),
+            metadata: entries,
+        };
+        let file = self.file.as_mut().ok_or_else(|| closed(&self.files))?;
+        file.writer
+            .write_metadata(&m)
+            .map_err(|source| RecordError::Mcap {
+                path: file.path.clone(),
+                action: "writing the metadata",
+                channel: "-",
+                source,
+            })?;
+        self.metadata.push(m);
         Ok(())
     }
 

@@ -306,28 +306,30 @@ pub fn decision(ctx: &Ctx) -> anyhow::Result<()> {
     let period = (!ctx.sim).then(|| Duration::from_secs_f64(dt));
     announce(&health, NodeId::Decision)?;
     serve(ctx, &[&preds_in, &commands], period, |ticked| {
+        // Predictions first: the odometry and the goal they are to be decided with were published
+        // before them, so both are in by the time they are read below, whatever the wake-ups'
+        // timing.
+        let mut fresh = false;
+        preds_in.drain(|p| {
+            *latest.get_or_insert_with(Default::default).as_mut() = *p;
+            fresh = true;
+        })?;
         if let Some(o) = odoms.latest()? {
             odom = o;
         }
         commands.drain(|c| core.command(c, &odom))?;
-        let mut result = Ok(());
-        preds_in.drain(|p| {
-            if ctx.sim {
-                let start = Instant::now();
-                let d = core.step(p.header.stamp_ns, p, &odom);
-                lat.record(start);
-                result = out.publish(&d);
-            } else {
-                *latest.get_or_insert_with(Default::default).as_mut() = *p;
-            }
-        })?;
-        result?;
-        if ticked {
-            // Without predictions yet, decide on an empty crowd: the mode and goal still show, and
-            // the supervisor holds the robot for the stale predictions.
+        // Under --sim on each new prediction (lockstep: one per scan, never two pending); on the
+        // robot on the timer, and without predictions yet on an empty crowd (the mode and goal
+        // still show, and the supervisor holds the robot for the stale predictions).
+        if (ctx.sim && fresh) || ticked {
             let p = latest.get_or_insert_with(Default::default);
+            let now_ns = if ctx.sim {
+                p.header.stamp_ns
+            } else {
+                monotonic_ns()
+            };
             let start = Instant::now();
-            let d = core.step(monotonic_ns(), p, &odom);
+            let d = core.step(now_ns, p, &odom);
             lat.record(start);
             out.publish(&d)?;
         }
@@ -358,81 +360,60 @@ pub fn supervisor(ctx: &Ctx) -> anyhow::Result<()> {
         "supervisor",
         Duration::from_secs_f64(ctx.cfg.actuation_period_s() / 2.0),
     );
-    let mut seq = 0u64;
     let mut last_faults = 0u32;
-    let mut mode = 0u32;
-    let mut people = 0u32;
-    let mut verdict = |now_ns: u64,
-                       header: ipc::Header,
-                       core: &SupervisorCore,
-                       mode: u32,
-                       people: u32|
-     -> Health {
-        let faults = core.faults(now_ns);
-        if faults != last_faults {
-            let names: Vec<&str> = ipc::Fault::in_bits(faults).map(ipc::Fault::name).collect();
+    let mut verdict = |core: &mut SupervisorCore,
+                       lat: &mut LatencyWindow,
+                       tick: &ipc::Header|
+     -> anyhow::Result<()> {
+        let start = Instant::now();
+        let v = core.verdict(tick);
+        lat.record(start);
+        if v.faults != last_faults {
+            let names: Vec<&str> = ipc::Fault::in_bits(v.faults)
+                .map(ipc::Fault::name)
+                .collect();
             tracing::warn!(faults = ?names, "supervisor faults changed");
-            last_faults = faults;
+            last_faults = v.faults;
         }
-        seq += 1;
-        Health {
-            header: ipc::Header {
-                seq,
-                stamp_ns: now_ns,
-                ..header
-            },
-            node: NodeId::Supervisor as u32,
-            mode,
-            faults,
-            people,
-            ..Health::default()
-        }
+        out.publish(&v)?;
+        Ok(())
     };
     let period = (!ctx.sim).then(|| Duration::from_secs_f64(ctx.cfg.actuation_period_s()));
     let triggers: [&dyn Waitable; 7] = [
         &scans, &odoms, &tracks, &preds, &decisions, &commands, &clock,
     ];
     announce(&out, NodeId::Supervisor)?;
+    let mut ticks = heapless::Vec::<ipc::Header, 16>::new();
     serve(ctx, &triggers, period, |ticked| {
+        // The clock first, then the data, newest stage first: whatever a tick or a stage's output
+        // was computed after is already in by the time it is read, so under `--sim` each verdict
+        // sees exactly the data published before its tick, whatever the wake-ups' timing.
+        ticks.clear();
+        clock.drain(|tick| {
+            let _ = ticks.push(*tick);
+        })?;
+        decisions.drain(|d| core.on_decision(d))?;
+        preds.drain(|p| core.on_predictions(p))?;
+        let mut latest_tracks = None;
+        tracks.drain(|t| latest_tracks = Some(*t))?;
         scans.drain(|s| core.on_scan(s))?;
         odoms.drain(|o| core.on_odom(o))?;
-        tracks.drain(|t| {
-            core.on_tracks(t);
-            people = t.items[..(t.count as usize).min(ipc::MAX_PEOPLE)]
-                .iter()
-                .filter(|t| t.reported != 0)
-                .count() as u32;
-        })?;
-        preds.drain(|p| core.on_predictions(p))?;
-        decisions.drain(|d| {
-            core.on_decision(d);
-            mode = d.mode;
-        })?;
         commands.drain(|c| core.on_command(c))?;
-        let mut result = Ok(());
-        clock.drain(|tick| {
-            let start = Instant::now();
-            let v = verdict(tick.stamp_ns, *tick, &core, mode, people);
-            lat.record(start);
-            result = out.publish(&v);
-        })?;
-        result?;
+        // Tracks are judged against the robot's position of their scan, which came before them.
+        if let Some(t) = &latest_tracks {
+            core.on_tracks(t);
+        }
+        for tick in &ticks {
+            verdict(&mut core, &mut lat, tick)?;
+        }
         if ticked {
             let now = monotonic_ns();
-            let start = Instant::now();
-            let v = verdict(
-                now,
-                ipc::Header {
-                    stamp_ns: now,
-                    source_stamp_ns: now,
-                    ..Default::default()
-                },
-                &core,
-                mode,
-                people,
-            );
-            lat.record(start);
-            out.publish(&v)?;
+            let tick = ipc::Header {
+                stamp_ns: now,
+                source_stamp_ns: now,
+                ..Default::default()
+            };
+            verdict(&mut core, &mut lat, &tick)?;
         }
         heartbeat(&out, &mut lat, NodeId::Supervisor)
     })
@@ -496,12 +477,8 @@ pub fn actuation(ctx: &Ctx, sink: Option<&mut dyn WheelSink>) -> anyhow::Result<
     };
     announce(&health, NodeId::Actuation)?;
     serve(ctx, &[&verdicts], period, |ticked| {
-        if let Some(d) = decisions.latest()? {
-            decision = d;
-        }
-        if let Some(o) = odoms.latest()? {
-            odom = o;
-        }
+        // The verdict first: the decision and odometry of its control period came before it,
+        // so they are in by the time they are read below, whatever the wake-ups' timing.
         let mut verdict = None;
         verdicts.drain(|h| {
             // seq 0 is the supervisor's start-up announcement, not a verdict.
@@ -509,6 +486,12 @@ pub fn actuation(ctx: &Ctx, sink: Option<&mut dyn WheelSink>) -> anyhow::Result<
                 verdict = Some(*h);
             }
         })?;
+        if let Some(d) = decisions.latest()? {
+            decision = d;
+        }
+        if let Some(o) = odoms.latest()? {
+            odom = o;
+        }
         match verdict {
             Some(v) => {
                 last_verdict = Instant::now();
@@ -599,6 +582,78 @@ pub fn lidar(ctx: &Ctx, mut feed: Option<&mut dyn LidarFeed>) -> anyhow::Result<
         heartbeat(&health, &mut lat, NodeId::Lidar)?;
     }
     Ok(())
+}
+
+/// The recorder node: every topic into rotating mcap files ([`crate::record`]) in
+/// `recorder.dir`, the run described in each file's metadata for `sonicd replay`. It finishes its
+/// file (summary, footer) when the nodes stop, on SIGINT and on SIGTERM. Under `--sim` it reports
+/// on `sonic/recorded` what it has written and the simulator waits for that every control period,
+/// so nothing is lost at any speed; on the robot the subscriber buffers hold the 80 ms that 4
+/// samples at 50 Hz last, which a recorder at under 1 % of a core never lags by.
+pub fn recorder(ctx: &Ctx) -> anyhow::Result<()> {
+    use crate::record::node::{Notes, RUN_METADATA, RunInfo, Taps, target};
+    use crate::record::{LogLevel, Recorder, RecorderConfig};
+    let node = ctx.node(NodeId::Recorder)?;
+    let taps = Taps::open(&node)?;
+    let (progress, health) = (RECORDED.outbox(&node)?, HEALTH.outbox(&node)?);
+    let unix_s = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs());
+    let (dir, base) = target(&ctx.cfg.recorder.dir, unix_s);
+    let config = RecorderConfig {
+        max_file_bytes: ctx.cfg.recorder.max_file_mb << 20,
+        ..RecorderConfig::default()
+    };
+    let mut rec = Recorder::create(&dir, &base, config)
+        .with_context(|| format!("recorder.dir = {}", ctx.cfg.recorder.dir.display()))?;
+    rec.add_metadata(RUN_METADATA, RunInfo::of(&ctx.cfg, ctx.sim)?.to_metadata())?;
+    let mut last_ns = if ctx.sim { 0 } else { monotonic_ns() };
+    rec.log(LogLevel::Info, "recorder", "recording started", last_ns)?;
+    tracing::info!(path = %rec.current_path().display(), "recording");
+    let mut notes = Notes::default();
+    let mut lat = LatencyWindow::new(
+        "recorder",
+        Duration::from_secs_f64(ODOM.buffer as f64 / ctx.cfg.rates.actuation_hz),
+    );
+    let t = &taps;
+    let triggers: [&dyn Waitable; 10] = [
+        &t.scan,
+        &t.odom,
+        &t.detections,
+        &t.tracks,
+        &t.predictions,
+        &t.decision,
+        &t.wheels,
+        &t.command,
+        &t.health,
+        &t.clock,
+    ];
+    announce(&health, NodeId::Recorder)?;
+    let served = serve(ctx, &triggers, None, |_| {
+        let start = Instant::now();
+        if let Some(stamp_ns) = taps.drain(&mut rec, &mut notes)? {
+            last_ns = stamp_ns;
+            progress.publish(&ipc::Header {
+                stamp_ns,
+                ..Default::default()
+            })?;
+        }
+        lat.record(start);
+        heartbeat(&health, &mut lat, NodeId::Recorder)
+    });
+    // What the others published while stopping, then the summary and footer.
+    if let Some(stamp_ns) = taps.drain(&mut rec, &mut notes)? {
+        last_ns = stamp_ns;
+    }
+    rec.log(LogLevel::Info, "recorder", "recording stopped", last_ns)?;
+    let done = rec.finish()?;
+    tracing::info!(
+        files = ?done.files,
+        messages = done.messages,
+        bytes = done.bytes,
+        "recording finished"
+    );
+    served
 }
 
 /// The ROSMASTER board: wheel commands out (the driver sends zero itself when they stop coming),

@@ -4,7 +4,8 @@
 //! by one (a clock tick, the supervisor's verdict, the actuation node's wheel command, which it
 //! integrates with Mecanum forward kinematics), and finally steps the humans with the motion the
 //! base really made. Each wait is on the node's own output, so the run is deterministic and as
-//! fast as the nodes are.
+//! fast as the nodes are. When recording, it also waits each control period for the recorder to
+//! have written the period (`sonic/recorded`), so the log misses nothing.
 //!
 //! The devices can be put back on the byte path ([`Devices`]):
 //! - `--lidar emulated`: each step's scan is streamed by the RPLIDAR emulator over a real pty as
@@ -327,16 +328,18 @@ fn wait_for<T: iceoryx2::prelude::ZeroCopySend + std::fmt::Debug + Copy + 'stati
     }
 }
 
-/// Waits until every pipeline node has announced itself on `sonic/health`.
-pub fn wait_for_nodes(health: &Inbox<ipc::Health>) -> anyhow::Result<()> {
-    let needed = [
-        NodeId::Perception,
-        NodeId::Prediction,
-        NodeId::Decision,
-        NodeId::Supervisor,
-        NodeId::Actuation,
-    ];
-    let mut seen = [false; 5];
+/// The nodes the simulator drives.
+pub const PIPELINE: [NodeId; 5] = [
+    NodeId::Perception,
+    NodeId::Prediction,
+    NodeId::Decision,
+    NodeId::Supervisor,
+    NodeId::Actuation,
+];
+
+/// Waits until every node of `needed` has announced itself on `sonic/health`.
+pub fn wait_for_nodes(health: &Inbox<ipc::Health>, needed: &[NodeId]) -> anyhow::Result<()> {
+    let mut seen = vec![false; needed.len()];
     let deadline = Instant::now() + NODE_TIMEOUT;
     while !seen.iter().all(|s| *s) {
         health.drain(|h| {
@@ -384,7 +387,13 @@ pub fn run(
         WHEELS.inbox(&node)?,
         HEALTH.inbox(&node)?,
     );
-    wait_for_nodes(&health)?;
+    let recorded = if ctx.cfg.recorder.enabled {
+        Some(RECORDED.inbox(&node)?)
+    } else {
+        None
+    };
+    let recorder = recorded.as_ref().map(|_| NodeId::Recorder);
+    wait_for_nodes(&health, &[&PIPELINE[..], recorder.as_slice()].concat())?;
 
     let mut world = World::new(&opts.world)?;
     let lidar = Lidar::new(&opts.lidar)?;
@@ -472,6 +481,9 @@ pub fn run(
                 clock_out.publish(&header(seq, now_ns))?;
                 let tick = now_ns;
                 let cmd = wait_for(ctx, &wheels, "wheel command", |w| w.header.stamp_ns == tick)?;
+                if let Some(r) = &recorded {
+                    wait_for(ctx, r, "the recorder", |h| h.stamp_ns >= tick)?;
+                }
                 now_ns += tick_ns;
                 if realtime {
                     let due = Duration::from_nanos(now_ns);

@@ -14,7 +14,7 @@ use serde_json::Value;
 use sonic_ipc::*;
 use sonicd::record::{
     Kind, LogLevel, LoggedMessage, RAW_ENCODING, RAW_SCHEMA_ENCODING, Record, Recorder,
-    RecorderConfig, log_files, read_log, recover,
+    RecorderConfig, log_files, read_log, read_metadata, recover,
 };
 
 /// A fresh, empty directory for one test.
@@ -257,6 +257,15 @@ fn assert_same(got: &LoggedMessage, want: &LoggedMessage, what: &str) {
 fn assert_same_all(got: &LoggedMessage, want: &LoggedMessage, what: &str) {
     assert_same(got, want, what);
     assert_eq!(format!("{got:?}"), format!("{want:?}"), "{what}");
+}
+
+/// Files of a few chunks each, so that rotation happens.
+fn small_files() -> RecorderConfig {
+    RecorderConfig {
+        chunk_bytes: 8 * 1024,
+        max_file_bytes: 48 * 1024,
+        ..RecorderConfig::default()
+    }
 }
 
 fn small_chunks() -> RecorderConfig {
@@ -644,12 +653,7 @@ fn without_foxglove_only_raw_channels_and_the_log() {
 #[test]
 fn rotation_makes_files_each_readable_alone() {
     let dir = scratch("rotation");
-    let config = RecorderConfig {
-        chunk_bytes: 8 * 1024,
-        max_file_bytes: 48 * 1024,
-        ..RecorderConfig::default()
-    };
-    let mut rec = Recorder::create(&dir, "run", config).unwrap();
+    let mut rec = Recorder::create(&dir, "run", small_files()).unwrap();
     let mut g = Gen::new(5, false);
     let sent: Vec<_> = (0..600).map(|i| g.message(i)).collect();
     for m in &sent {
@@ -680,6 +684,45 @@ fn rotation_makes_files_each_readable_alone() {
     for (i, (a, b)) in got.iter().zip(&sent).enumerate() {
         assert_same(a, b, &format!("message {i}"));
     }
+}
+
+#[test]
+fn metadata_is_in_every_file_and_found_in_a_cut_one() {
+    let dir = scratch("metadata");
+    let entries = BTreeMap::from([
+        (
+            "config".to_owned(),
+            "[robot]\nmax_speed_mps = 0.7\n".to_owned(),
+        ),
+        ("sim".to_owned(), "true".to_owned()),
+    ]);
+    let mut rec = Recorder::create(&dir, "run", small_files()).unwrap();
+    rec.add_metadata("sonicd", entries.clone()).unwrap();
+    let mut g = Gen::new(3, false);
+    for i in 0..400 {
+        rec.record_logged(&g.message(i)).unwrap();
+    }
+    let files = rec.finish().unwrap().files;
+    assert!(files.len() >= 3, "{files:?}");
+    for f in &files {
+        assert_eq!(read_metadata(f, "sonicd").unwrap(), Some(entries.clone()));
+        assert_eq!(read_metadata(f, "other").unwrap(), None);
+        // The mcap crate's summary indexes it too (what Foxglove's metadata panel reads).
+        let bytes = std::fs::read(f).unwrap();
+        let s = mcap::Summary::read(&bytes).unwrap().unwrap();
+        assert_eq!(s.metadata_indexes.len(), 1);
+        let m = mcap::read::metadata(&bytes, &s.metadata_indexes[0]).unwrap();
+        assert_eq!((m.name.as_str(), &m.metadata), ("sonicd", &entries));
+    }
+    // A file cut off (SIGKILL) still says what run it was.
+    let full = std::fs::read(&files[0]).unwrap();
+    let cut = dir.join("cut.mcap");
+    std::fs::write(&cut, &full[..full.len() / 2]).unwrap();
+    assert_eq!(read_metadata(&cut, "sonicd").unwrap(), Some(entries));
+    // Garbage is an error naming the file, not a quiet "no metadata".
+    std::fs::write(&cut, b"not an mcap file at all").unwrap();
+    let e = read_metadata(&cut, "sonicd").unwrap_err().to_string();
+    assert!(e.contains("cut.mcap"), "{e}");
 }
 
 /// For each chunk of a finished file, where it ends and how many raw messages it holds.

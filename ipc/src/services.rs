@@ -24,3 +24,7 @@ pub const HEALTH: Topic<Health> = Topic::new("sonic/health", 16);
 /// The simulated clock under `sonicd --sim`: one tick per control period, in lockstep with the
 /// world (absent on the robot, where nodes use the monotonic clock).
 pub const CLOCK: Topic<Header> = Topic::new("sonic/clock", 16);
+/// The recorder's progress under `sonicd --sim`: the stamp of the newest wheel command it has
+/// written (with everything before it). The simulator waits for it each control period, so the
+/// recorder loses nothing however fast the simulation runs.
+pub const RECORDED: Topic<Header> = Topic::new("sonic/recorded", 16);

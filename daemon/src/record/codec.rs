@@ -366,6 +366,22 @@ impl LoggedMessage {
         }
     }
 
+    /// Appends the packed encoding (the raw channel's bytes) to `out`.
+    pub fn encode(&self, out: &mut Vec<u8>) {
+        match self {
+            LoggedMessage::Scan(m) => m.encode(out),
+            LoggedMessage::Odometry(m) => m.encode(out),
+            LoggedMessage::Detections(m) => m.encode(out),
+            LoggedMessage::Tracks(m) => m.encode(out),
+            LoggedMessage::Predictions(m) => m.encode(out),
+            LoggedMessage::Decision(m) => m.encode(out),
+            LoggedMessage::Wheels(m) => m.encode(out),
+            LoggedMessage::Command(m) => m.encode(out),
+            LoggedMessage::Health(m) => m.encode(out),
+            LoggedMessage::Clock(m) => m.encode(out),
+        }
+    }
+
     /// Decodes a raw message of `kind`.
     pub fn decode(kind: Kind, bytes: &[u8]) -> Result<Self, DecodeError> {
         Ok(match kind {

@@ -1,12 +1,13 @@
 //! Reading the raw ipc messages back, for replay and post-mortems.
 
+use std::collections::BTreeMap;
 use std::fs::File;
-use std::io::{self, BufReader};
+use std::io::{self, BufReader, Read};
 use std::path::{Path, PathBuf};
 
 use mcap::McapError;
 use mcap::io::MessageReader;
-use mcap::sans_io::LinearReaderOptions;
+use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 
 use super::codec::{DecodeError, Kind, LoggedMessage, RAW_ENCODING};
 use super::{RecordError, Recorder};
@@ -174,6 +175,58 @@ impl Iterator for LogReader {
         }
         None
     }
+}
+
+/// The entries of the first metadata record named `name` in `path`, if it has one (the recorder
+/// writes its records at the start of every file). Chunks are skipped, not decompressed, so even
+/// a long file costs only its reading; a file cut off by SIGKILL is read up to the cut.
+pub fn read_metadata(
+    path: impl AsRef<Path>,
+    name: &str,
+) -> Result<Option<BTreeMap<String, String>>, ReadError> {
+    let path = path.as_ref();
+    let mcap_err = |source| ReadError::Mcap {
+        path: path.to_path_buf(),
+        source,
+    };
+    let mut file = File::open(path).map_err(|source| ReadError::Io {
+        path: path.to_path_buf(),
+        action: "opening",
+        source,
+    })?;
+    let mut reader =
+        LinearReader::new_with_options(LinearReaderOptions::default().with_emit_chunks(true));
+    while let Some(event) = reader.next_event() {
+        match event {
+            Ok(LinearReadEvent::ReadRequest(need)) => {
+                let read = loop {
+                    match file.read(reader.insert(need)) {
+                        Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+                        r => break r,
+                    }
+                };
+                let read = read.map_err(|source| ReadError::Io {
+                    path: path.to_path_buf(),
+                    action: "reading",
+                    source,
+                })?;
+                reader.notify_read(read);
+            }
+            Ok(LinearReadEvent::Record { opcode, data }) => {
+                match mcap::parse_record(opcode, data).map_err(mcap_err)? {
+                    mcap::records::Record::Metadata(m) if m.name == name => {
+                        return Ok(Some(m.metadata));
+                    }
+                    // The summary repeats no metadata: nothing more to find after the data.
+                    mcap::records::Record::DataEnd(_) => break,
+                    _ => {}
+                }
+            }
+            Err(McapError::UnexpectedEof) => break,
+            Err(source) => return Err(mcap_err(source)),
+        }
+    }
+    Ok(None)
 }
 
 /// The files of a recording in `dir` named `base_name`, in recording order (`base_name.mcap`,

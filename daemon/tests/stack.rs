@@ -1,0 +1,52 @@
+//! The node cores in one thread (`sonicd::stack`, what the latency and memory benchmarks and the
+//! allocation test measure) run exactly what `sonicd --sim` runs over iceoryx2: the same episodes
+//! give the same metrics.
+
+mod common;
+
+use std::process::Command;
+
+use common::{SONICD, metrics_line, private_ipc};
+use sonic_sim::lidar::LidarConfig;
+use sonic_sim::metrics::{Summary, table_row};
+use sonic_sim::world::WorldConfig;
+use sonicd::config::Config;
+use sonicd::stack::{SimWorld, Stack, start_episode, step};
+
+const EPISODES: usize = 6;
+
+/// The numbers of a metrics row (its label left out).
+fn numbers(row: &str) -> Vec<String> {
+    row.split('|')
+        .skip(3)
+        .map(|c| c.trim().to_owned())
+        .collect()
+}
+
+#[test]
+fn the_stack_in_one_thread_gives_the_metrics_of_sonicd_sim() {
+    let ipc = private_ipc("stack");
+    let out = Command::new(SONICD)
+        .args(["--sim", "--episodes", &EPISODES.to_string()])
+        .args(["--ipc-config", ipc.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let daemon = metrics_line(&String::from_utf8_lossy(&out.stdout));
+
+    let cfg = Config::embedded().unwrap();
+    let (planner, dt) = sonicd::runtime::planner(&cfg).unwrap();
+    let mut stack = Stack::new(&cfg, planner, dt).unwrap();
+    let mut sim = SimWorld::new(&WorldConfig::default(), &LidarConfig::default(), &cfg, 0).unwrap();
+    start_episode(&mut stack, &mut sim);
+    let mut episodes = Vec::new();
+    while episodes.len() < EPISODES {
+        episodes.extend(step(&mut stack, &mut sim));
+    }
+    let row = table_row("stack", "", &Summary::of(&episodes), &Summary::default());
+    assert_eq!(numbers(&row), numbers(&daemon), "{row}\n{daemon}");
+}
