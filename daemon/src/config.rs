@@ -193,18 +193,9 @@ fn parse(origin: &str, text: &str) -> Result<toml::Table, ConfigError> {
     })
 }
 
-/// Overlays `over` onto `base`, table by table (how a config file overrides the defaults, and
-/// how `sonicd replay --config` overrides a recorded config).
-pub fn merge(base: &mut toml::Table, over: toml::Table) {
-    for (key, value) in over {
-        match (base.get_mut(&key), value) {
-            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
-            (_, v) => {
-                base.insert(key, v);
-            }
-        }
-    }
-}
+/// Overlays a config file onto the defaults, table by table (also how `sonicd replay --config`
+/// overrides a recorded config).
+pub use sonic_sim::config::merge;
 
 fn range(field: &str, value: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
     if value.is_finite() && (lo..=hi).contains(&value) {
@@ -281,7 +272,12 @@ impl Config {
             2.0,
         )?;
         let p = &self.policy;
-        range("policy.orca_person_radius_m", p.orca_person_radius_m, 0.0, 2.0)?;
+        range(
+            "policy.orca_person_radius_m",
+            p.orca_person_radius_m,
+            0.0,
+            2.0,
+        )?;
         range(
             "policy.orca_predicted_steps",
             f64::from(p.orca_predicted_steps),
