@@ -326,70 +326,68 @@ impl DecisionCore {
     /// The planner's velocity; an error or a non-finite output is reported as not ok (and the
     /// supervisor stops the robot).
     fn plan(&mut self, robot: RobotState, episode_start: bool) -> (Vector2<f64>, bool) {
-        let v = match &mut self.planner {
-            Planner::Onnx(policy) => {
-                let mut out = PolicyOutput::default();
-                match policy.step(
-                    &PolicyInput {
-                        observation: &self.observation,
-                        episode_start,
-                    },
-                    &mut out,
-                ) {
-                    Ok(()) => Vector2::new(f64::from(out.action[0]), f64::from(out.action[1])),
-                    Err(e) => {
-                        tracing::warn!(error = %e, "policy failed");
-                        return (Vector2::zeros(), false);
+        let v =
+            match &mut self.planner {
+                Planner::Onnx(policy) => {
+                    let mut out = PolicyOutput::default();
+                    match policy.step(
+                        &PolicyInput {
+                            observation: &self.observation,
+                            episode_start,
+                        },
+                        &mut out,
+                    ) {
+                        Ok(()) => Vector2::new(f64::from(out.action[0]), f64::from(out.action[1])),
+                        Err(e) => {
+                            tracing::warn!(error = %e, "policy failed");
+                            return (Vector2::zeros(), false);
+                        }
                     }
                 }
-            }
-            Planner::Orca(orca) => {
-                let (dt, min_radius_m, steps) = (
-                    self.dt_s,
-                    self.orca_person_radius_m,
-                    self.orca_predicted_steps,
-                );
-                let agents = self
-                    .predictions
-                    .people
-                    .iter()
-                    .zip(&self.radii.people)
-                    .filter(|(p, _)| p.reported)
-                    .flat_map(move |(p, r)| {
-                        // The constant-velocity prediction's velocity, as the reference baseline
-                        // gives each future slice its velocity.
-                        let vel = (p.future[0] - p.pos) / dt;
-                        let now = Body {
-                            pos: p.pos,
-                            vel,
-                            radius_m: p.radius_m.max(min_radius_m),
-                        };
-                        let ahead =
-                            p.future
-                                .iter()
-                                .zip(r.radii_m)
-                                .take(steps)
-                                .map(move |(f, u)| Body {
-                                    pos: *f,
+                Planner::Orca(orca) => {
+                    let (dt, min_radius_m, steps) = (
+                        self.dt_s,
+                        self.orca_person_radius_m,
+                        self.orca_predicted_steps,
+                    );
+                    let agents =
+                        self.predictions
+                            .people
+                            .iter()
+                            .zip(&self.radii.people)
+                            .filter(|(p, _)| p.reported)
+                            .flat_map(move |(p, r)| {
+                                // The constant-velocity prediction's velocity, as the reference baseline
+                                // gives each future slice its velocity.
+                                let vel = (p.future[0] - p.pos) / dt;
+                                let now = Body {
+                                    pos: p.pos,
                                     vel,
-                                    radius_m: now.radius_m + u.clamp(0.0, 1.0),
-                                });
-                        std::iter::once(now).chain(ahead)
-                    });
-                let me = Decider {
-                    body: Body {
-                        pos: robot.pos,
-                        vel: robot.vel,
-                        radius_m: self.robot_radius_m,
-                    },
-                    goal: robot.goal,
-                    pref_speed_mps: self.max_speed_mps,
-                    max_speed_mps: self.max_speed_mps,
-                    neighbor_dist_m: 10.0,
-                };
-                orca.crowdnav_velocity(&me, agents, &OrcaConfig::default(), self.dt_s)
-            }
-        };
+                                    radius_m: p.radius_m.max(min_radius_m),
+                                };
+                                let ahead = p.future.iter().zip(r.radii_m).take(steps).map(
+                                    move |(f, u)| Body {
+                                        pos: *f,
+                                        vel,
+                                        radius_m: now.radius_m + u.clamp(0.0, 1.0),
+                                    },
+                                );
+                                std::iter::once(now).chain(ahead)
+                            });
+                    let me = Decider {
+                        body: Body {
+                            pos: robot.pos,
+                            vel: robot.vel,
+                            radius_m: self.robot_radius_m,
+                        },
+                        goal: robot.goal,
+                        pref_speed_mps: self.max_speed_mps,
+                        max_speed_mps: self.max_speed_mps,
+                        neighbor_dist_m: 10.0,
+                    };
+                    orca.crowdnav_velocity(&me, agents, &OrcaConfig::default(), self.dt_s)
+                }
+            };
         let ok = v.x.is_finite() && v.y.is_finite() && v.norm() < 10.0;
         (if ok { v } else { Vector2::zeros() }, ok)
     }
