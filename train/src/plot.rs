@@ -112,6 +112,8 @@ pub fn write_png(rows: &[CurveRow], path: &Path) -> Result<(), PlotError> {
         chart
             .configure_mesh()
             .x_desc("environment steps")
+            .x_labels(6)
+            .x_label_formatter(&|x| format!("{:.2}M", x / 1e6))
             .label_style((FONT_FAMILY, 14))
             .draw()
             .map_err(|e| err(e.to_string()))?;
