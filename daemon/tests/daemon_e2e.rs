@@ -5,7 +5,6 @@
 //! running in parallel never see each other's services.
 
 use std::path::PathBuf;
-use std::process::Command;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -17,48 +16,16 @@ use sonicd::runtime::{self, Ctx, TopicOnly, monotonic_ns};
 
 mod common;
 
-use common::{SONICD, metrics_line, pipeline_processes, private_ipc, sonicctl};
+use common::{pipeline_processes, private_ipc, run_sim, sonicctl};
 
 #[test]
 fn sim_as_threads_and_as_processes_gives_the_same_metrics() {
-    let threads_ipc = private_ipc("threads");
-    let out = Command::new(SONICD)
-        .args([
-            "--sim",
-            "--episodes",
-            "3",
-            "--ipc-config",
-            threads_ipc.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let threads = metrics_line(&String::from_utf8_lossy(&out.stdout));
-
+    let (threads, _) = run_sim(&private_ipc("threads"), &["--episodes", "3"]);
     let procs_ipc = private_ipc("procs");
     let nodes = pipeline_processes(&procs_ipc);
-    let out = Command::new(SONICD)
-        .args([
-            "--sim",
-            "--external-nodes",
-            "--episodes",
-            "3",
-            "--ipc-config",
-            procs_ipc.to_str().unwrap(),
-        ])
-        .output()
-        .unwrap();
+    let (procs, _) = run_sim(&procs_ipc, &["--external-nodes", "--episodes", "3"]);
     drop(nodes);
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert_eq!(metrics_line(&String::from_utf8_lossy(&out.stdout)), threads);
+    assert_eq!(procs, threads);
 }
 
 fn ctx(ipc_config: PathBuf) -> Ctx {

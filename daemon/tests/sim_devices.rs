@@ -6,19 +6,10 @@ mod common;
 
 use std::process::Command;
 
-use common::{SONICD, metrics_line, private_ipc};
+use common::{SONICD, private_ipc, run_sim};
 
-fn sim(tag: &str, extra: &[&str]) -> (String, String) {
-    let ipc = private_ipc(tag);
-    let out = Command::new(SONICD)
-        .args(["--sim", "--ipc-config", ipc.to_str().unwrap()])
-        .args(extra)
-        .env("NO_COLOR", "1")
-        .output()
-        .unwrap();
-    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
-    assert!(out.status.success(), "{stderr}");
-    (metrics_line(&String::from_utf8_lossy(&out.stdout)), stderr)
+fn sim(tag: &str, args: &[&str]) -> (String, String) {
+    run_sim(&private_ipc(tag), args)
 }
 
 /// The PL column (mean path length, m) of a metrics row.

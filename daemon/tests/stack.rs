@@ -4,9 +4,7 @@
 
 mod common;
 
-use std::process::Command;
-
-use common::{SONICD, metrics_line, private_ipc};
+use common::{private_ipc, run_sim};
 use sonic_sim::lidar::LidarConfig;
 use sonic_sim::metrics::{Summary, table_row};
 use sonic_sim::world::WorldConfig;
@@ -25,18 +23,10 @@ fn numbers(row: &str) -> Vec<String> {
 
 #[test]
 fn the_stack_in_one_thread_gives_the_metrics_of_sonicd_sim() {
-    let ipc = private_ipc("stack");
-    let out = Command::new(SONICD)
-        .args(["--sim", "--episodes", &EPISODES.to_string()])
-        .args(["--ipc-config", ipc.to_str().unwrap()])
-        .output()
-        .unwrap();
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
+    let (daemon, _) = run_sim(
+        &private_ipc("stack"),
+        &["--episodes", &EPISODES.to_string()],
     );
-    let daemon = metrics_line(&String::from_utf8_lossy(&out.stdout));
 
     let cfg = Config::embedded().unwrap();
     let (planner, dt) = sonicd::runtime::planner(&cfg).unwrap();

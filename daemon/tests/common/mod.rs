@@ -44,6 +44,20 @@ pub fn metrics_line(stdout: &str) -> String {
         .to_owned()
 }
 
+/// Runs `sonicd --sim ARGS` to the end on the private iceoryx2 of `ipc` and returns its metrics
+/// row and its log; a failed run fails the test with the log.
+pub fn run_sim(ipc: &Path, args: &[&str]) -> (String, String) {
+    let out = Command::new(SONICD)
+        .args(["--sim", "--ipc-config", ipc.to_str().unwrap()])
+        .args(args)
+        .env("NO_COLOR", "1")
+        .output()
+        .unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(out.status.success(), "{stderr}");
+    (metrics_line(&String::from_utf8_lossy(&out.stdout)), stderr)
+}
+
 /// Child processes killed when the test ends, passed or not.
 pub struct Killed(pub Vec<Child>);
 
