@@ -8,7 +8,13 @@ use std::process::Command;
 
 use common::{SONICD, private_ipc, run_sim};
 
+/// One device run at a time: the emulated LiDAR turns at a fixed rate, and a lidar node starved
+/// of CPU by a parallel run misses a revolution, which the run reports as an error (it never
+/// mislabels a scan).
+static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
 fn sim(tag: &str, args: &[&str]) -> (String, String) {
+    let _turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
     run_sim(&private_ipc(tag), args)
 }
 
