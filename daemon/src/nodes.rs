@@ -196,6 +196,8 @@ impl PredictionCore {
 }
 
 /// How the decision node turns the observation into a velocity.
+// One per decision node, built once and never moved in the loop: ORCA's fixed buffers may be big.
+#[allow(clippy::large_enum_variant)]
 pub enum Planner {
     /// The exported SoNIC policy.
     Onnx(Box<OnnxPolicy>),

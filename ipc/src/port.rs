@@ -85,17 +85,14 @@ const MAX_PUBLISHERS: usize = 12;
 const MAX_SUBSCRIBERS: usize = 16;
 const MAX_NODES: usize = 32;
 
+/// A topic's publish-subscribe service and the event service paired with it.
+type Services<T> = (
+    iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, T, ()>,
+    iceoryx2::service::port_factory::event::PortFactory<Svc>,
+);
+
 impl<T: ZeroCopySend + Debug + Copy + 'static> Topic<T> {
-    fn services(
-        &self,
-        node: &Node<Svc>,
-    ) -> Result<
-        (
-            iceoryx2::service::port_factory::publish_subscribe::PortFactory<Svc, T, ()>,
-            iceoryx2::service::port_factory::event::PortFactory<Svc>,
-        ),
-        IpcError,
-    > {
+    fn services(&self, node: &Node<Svc>) -> Result<Services<T>, IpcError> {
         let name: ServiceName = self
             .name
             .try_into()

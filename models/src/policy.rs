@@ -212,10 +212,10 @@ impl OnnxPolicy {
 
     /// Zeroes the recurrent state.
     pub fn reset(&mut self) {
-        if let Ok(mut view) = self.hidden.try_as_plain_ram_mut() {
-            if let Ok(h) = view.as_slice_mut::<f32>() {
-                h.fill(0.0);
-            }
+        if let Ok(mut view) = self.hidden.try_as_plain_ram_mut()
+            && let Ok(h) = view.as_slice_mut::<f32>()
+        {
+            h.fill(0.0);
         }
     }
 
