@@ -168,6 +168,16 @@ impl Default for LagrangeConfig {
     }
 }
 
+/// The expert that labels the visited states.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Expert {
+    /// No guidance (the paper).
+    None,
+    /// The ORCA robot on the true current crowd (`sonic_sim::policy::OrcaRobot`).
+    Orca,
+}
+
 /// Guidance by an expert (our addition to the paper, off in its preset): at every state the
 /// policy visits, the expert's velocity labels it, and `coef x |mean - expert|^2` joins the PPO
 /// loss with a weight falling linearly to 0 at `decay_steps`. The rollouts stay on-policy, so PPO
@@ -176,8 +186,8 @@ impl Default for LagrangeConfig {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ImitationConfig {
-    /// Expert policy: `none` or `orca` (the ORCA robot on the true current crowd).
-    pub expert: String,
+    /// Expert policy.
+    pub expert: Expert,
     /// Initial weight of the imitation loss.
     pub coef: f64,
     /// Environment steps after which the weight is 0.
@@ -187,7 +197,7 @@ pub struct ImitationConfig {
 impl Default for ImitationConfig {
     fn default() -> Self {
         Self {
-            expert: "none".into(),
+            expert: Expert::None,
             coef: 0.0,
             decay_steps: 0,
         }
@@ -197,7 +207,7 @@ impl Default for ImitationConfig {
 impl ImitationConfig {
     /// The weight of the imitation loss after `steps` environment steps (0 without an expert).
     pub fn weight(&self, steps: u64) -> f64 {
-        if self.expert == "none" || steps >= self.decay_steps {
+        if self.expert == Expert::None || steps >= self.decay_steps {
             return 0.0;
         }
         self.coef * (1.0 - steps as f64 / self.decay_steps as f64)
@@ -265,7 +275,7 @@ impl Default for TrainConfig {
                 ..LagrangeConfig::default()
             },
             imitation: ImitationConfig {
-                expert: "orca".into(),
+                expert: Expert::Orca,
                 coef: 10.0,
                 decay_steps: 1_000_000,
             },
@@ -358,13 +368,6 @@ impl TrainConfig {
                 return Err(bad(field, v, format!("a finite number in [{lo}, {hi}]")));
             }
         }
-        if !["none", "orca"].contains(&self.imitation.expert.as_str()) {
-            return Err(bad(
-                "imitation.expert",
-                &self.imitation.expert,
-                "none or orca",
-            ));
-        }
         let c = self.imitation.coef;
         if !(c.is_finite() && (0.0..=1e6).contains(&c)) {
             return Err(bad("imitation.coef", c, "a finite number in [0, 1e6]"));
@@ -390,7 +393,7 @@ mod tests {
     #[test]
     fn imitation_weight_falls_linearly_to_zero() {
         let c = ImitationConfig {
-            expert: "orca".into(),
+            expert: Expert::Orca,
             coef: 2.0,
             decay_steps: 100,
         };
@@ -399,7 +402,7 @@ mod tests {
         assert_eq!(c.weight(100), 0.0);
         assert_eq!(c.weight(1_000), 0.0);
         let none = ImitationConfig {
-            expert: "none".into(),
+            expert: Expert::None,
             ..c
         };
         assert_eq!(none.weight(0), 0.0);
@@ -425,8 +428,10 @@ mod tests {
 
     #[test]
     fn unknown_expert_is_refused_by_name() {
-        let mut cfg = TrainConfig::default();
-        cfg.imitation.expert = "oracle".into();
-        assert_eq!(cfg.validate().unwrap_err().field, "imitation.expert");
+        let err = TrainConfig::default()
+            .overlay("[imitation]\nexpert = \"oracle\"\n")
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("expert") && err.contains("oracle"), "{err}");
     }
 }

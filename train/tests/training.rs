@@ -1,7 +1,7 @@
 //! End-to-end checks of the trainer: a tiny run moves its losses and lambda the right way, and a
 //! resumed run equals an uninterrupted one.
 
-use sonic_train::config::ImitationConfig;
+use sonic_train::config::{Expert, ImitationConfig};
 use sonic_train::net::NetConfig;
 use sonic_train::{TrainConfig, Trainer, Variant};
 
@@ -45,7 +45,7 @@ fn imitation_pulls_the_mean_towards_the_expert_then_stops() {
     let mut cfg = tiny();
     let steps_per_update = cfg.steps_per_update();
     cfg.imitation = ImitationConfig {
-        expert: "orca".into(),
+        expert: Expert::Orca,
         coef: 10.0,
         decay_steps: 10 * steps_per_update,
     };
