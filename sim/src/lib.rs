@@ -4,6 +4,7 @@ pub mod config;
 pub mod eval;
 pub mod lidar;
 pub mod metrics;
+pub mod oracle;
 pub mod orca;
 pub mod policy;
 pub mod render;

@@ -122,9 +122,10 @@ impl RobotPolicy for StraightRobot {
     }
 }
 
-/// The baseline named `name` (`orca`, `sf` or `straight`).
+/// The baseline named `name` (`orca`, `sf`, `straight`, or `oracle`, the privileged teacher).
 pub fn baseline(name: &str) -> Option<Box<dyn RobotPolicy>> {
     match name {
+        "oracle" => Some(Box::new(crate::oracle::OracleRobot::default())),
         "orca" => Some(Box::new(OrcaRobot::default())),
         "sf" => Some(Box::new(SocialForceRobot)),
         "straight" => Some(Box::new(StraightRobot)),

@@ -787,6 +787,46 @@ impl World {
         }
     }
 
+    /// A copy of this world that no longer computes the ground-truth futures: a planner's
+    /// look-ahead, which steps the copy many times and needs only where everybody goes.
+    pub fn without_futures(&self) -> World {
+        let mut w = self.clone();
+        w.cfg.ground_truth_futures = false;
+        w.futures.clear();
+        w
+    }
+
+    /// Replaces the scene with a hand-built one (tests and what-if studies): the robot, and the
+    /// humans with the scenario's policy; the episode clock, the RNG and the person counter stay.
+    /// Fails when there are more humans than a world holds.
+    pub fn set_scene(&mut self, robot: Robot, humans: &[Human]) -> Result<(), ConfigError> {
+        if humans.len() > MAX_HUMANS {
+            return Err(ConfigError::new(
+                "humans",
+                humans.len(),
+                format!("at most {MAX_HUMANS}"),
+            ));
+        }
+        let policy = match self.cfg.scenario {
+            Scenario::SocialForce => HumanPolicy::SocialForce,
+            _ => HumanPolicy::Orca,
+        };
+        self.robot = robot;
+        self.potential = -(robot.pos - robot.goal).norm();
+        self.humans.clear();
+        self.slots.clear();
+        for h in humans {
+            let _ = self.humans.push(*h);
+            let _ = self.slots.push(Slot {
+                policy,
+                rushing: false,
+            });
+        }
+        self.refresh_visibility();
+        self.compute_futures();
+        Ok(())
+    }
+
     /// The robot.
     pub fn robot(&self) -> &Robot {
         &self.robot

@@ -2,6 +2,8 @@
 //! in [`TrainConfig::paper`] and the defaults tuned for 2 CPU cores in [`TrainConfig::default`].
 
 use serde::{Deserialize, Serialize};
+use sonic_sim::oracle::OracleRobot;
+use sonic_sim::policy::{OrcaRobot, RobotPolicy};
 use sonic_sim::sonic_env::SonicEnvConfig;
 
 use crate::net::NetConfig;
@@ -176,6 +178,20 @@ pub enum Expert {
     None,
     /// The ORCA robot on the true current crowd (`sonic_sim::policy::OrcaRobot`).
     Orca,
+    /// The privileged teacher, which plans on the crowd's true future and prefers ORCA's velocity
+    /// where that is safe (`sonic_sim::oracle::OracleRobot::teacher`).
+    Oracle,
+}
+
+impl Expert {
+    /// The expert's robot policy (none without an expert).
+    pub fn robot(self) -> Option<Box<dyn RobotPolicy>> {
+        match self {
+            Expert::None => None,
+            Expert::Orca => Some(Box::new(OrcaRobot::default())),
+            Expert::Oracle => Some(Box::new(OracleRobot::teacher())),
+        }
+    }
 }
 
 /// Guidance by an expert (our addition to the paper, off in its preset): at every state the
@@ -270,12 +286,9 @@ impl Default for TrainConfig {
                 action_std: 0.3,
                 ..PpoConfig::paper()
             },
-            lagrange: LagrangeConfig {
-                lr: 1e-2,
-                ..LagrangeConfig::default()
-            },
+            lagrange: LagrangeConfig::default(),
             imitation: ImitationConfig {
-                expert: Expert::Orca,
+                expert: Expert::Oracle,
                 coef: 10.0,
                 decay_steps: 1_000_000,
             },
@@ -409,6 +422,26 @@ mod tests {
     }
 
     #[test]
+    fn lambda_keeps_the_reward_in_charge_over_a_whole_default_run() {
+        // Adam moves lambda by about its learning rate per update whatever the violation: with the
+        // old default (1e-2) a cost stuck above the limit made lambda 5 after 2e6 steps, and the
+        // combined advantage (A_R - lambda A_C) / (1 + lambda) mostly cost (the robot froze).
+        let cfg = TrainConfig::default();
+        let mut lambda = crate::ppo::Lagrange::new(cfg.lagrange.init, cfg.lagrange.lr);
+        for _ in 0..2_000_000 / cfg.steps_per_update() {
+            lambda.update(
+                Some(10.0 * cfg.lagrange.cost_limit),
+                cfg.lagrange.cost_limit,
+            );
+        }
+        assert!(
+            lambda.value < 1.0,
+            "lambda {} after 2e6 steps",
+            lambda.value
+        );
+    }
+
+    #[test]
     fn a_partial_table_keeps_the_base_values_around_it() {
         let base = TrainConfig::default();
         let cfg = base
@@ -429,9 +462,9 @@ mod tests {
     #[test]
     fn unknown_expert_is_refused_by_name() {
         let err = TrainConfig::default()
-            .overlay("[imitation]\nexpert = \"oracle\"\n")
+            .overlay("[imitation]\nexpert = \"human\"\n")
             .unwrap_err()
             .to_string();
-        assert!(err.contains("expert") && err.contains("oracle"), "{err}");
+        assert!(err.contains("expert") && err.contains("human"), "{err}");
     }
 }

@@ -9,7 +9,7 @@ use anyhow::{Context, bail};
 use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
 use sonic_train::net::NetConfig;
-use sonic_train::plot::{write_csv, write_png};
+use sonic_train::plot::{read_reference_curve, write_csv, write_png};
 use sonic_train::{TrainConfig, Trainer, Variant, export_policy};
 
 #[derive(Parser, Debug)]
@@ -61,6 +61,19 @@ enum Command {
         #[arg(long)]
         checkpoint: PathBuf,
         /// The ONNX file to write.
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Redraw the curves of a checkpoint directory, with the reference's training curve beside
+    /// ours.
+    Plot {
+        /// Run directory with checkpoint.toml.
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// The reference's progress.csv (shared/reference/curves/reference-sonic-gst-progress.csv).
+        #[arg(long)]
+        reference: PathBuf,
+        /// The PNG to write.
         #[arg(long)]
         out: PathBuf,
     },
@@ -128,6 +141,17 @@ fn main() -> anyhow::Result<()> {
                 t.steps_done(),
                 t.updates_done()
             );
+            Ok(())
+        }
+        Command::Plot {
+            checkpoint,
+            reference,
+            out,
+        } => {
+            let t = Trainer::resume(&checkpoint)
+                .with_context(|| format!("loading {}", checkpoint.display()))?;
+            write_png(t.curves(), &read_reference_curve(&reference)?, &out)?;
+            println!("wrote {}", out.display());
             Ok(())
         }
         Command::Bench { updates, presets } => bench(updates, &presets),
@@ -232,7 +256,7 @@ fn train(trainer: &mut Trainer, out: &Path) -> anyhow::Result<()> {
 fn checkpoint(trainer: &Trainer, out: &Path) -> anyhow::Result<()> {
     trainer.save(out)?;
     write_csv(trainer.curves(), &out.join("curves.csv"))?;
-    write_png(trainer.curves(), &out.join("curves.png"))?;
+    write_png(trainer.curves(), &[], &out.join("curves.png"))?;
     export_policy(trainer, &out.join("policy.onnx"))?;
     Ok(())
 }

@@ -43,8 +43,44 @@ pub fn write_csv(rows: &[CurveRow], path: &Path) -> Result<(), PlotError> {
     })
 }
 
-/// Draws the curves of `rows` against environment steps to a PNG at `path`.
-pub fn write_png(rows: &[CurveRow], path: &Path) -> Result<(), PlotError> {
+/// The reference's training curve, (env steps, mean training-episode reward), from its
+/// `progress.csv` (columns `misc/total_timesteps` and `eprewmean`; shared/reference/curves).
+pub fn read_reference_curve(path: &Path) -> Result<Vec<(f64, f64)>, PlotError> {
+    let err = |m: String| PlotError {
+        path: path.display().to_string(),
+        message: m,
+    };
+    let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().unwrap_or_default().split(',').collect();
+    let col = |name: &str| {
+        header
+            .iter()
+            .position(|h| *h == name)
+            .ok_or_else(|| err(format!("no column `{name}`")))
+    };
+    let (steps, reward) = (col("misc/total_timesteps")?, col("eprewmean")?);
+    lines
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| {
+            let f: Vec<&str> = l.split(',').collect();
+            let num = |c: usize| f.get(c).and_then(|v| v.trim().parse::<f64>().ok());
+            match (num(steps), num(reward)) {
+                (Some(s), Some(r)) => Ok((s, r)),
+                _ => Err(err(format!("line {}: not two numbers in `{l}`", i + 2))),
+            }
+        })
+        .collect()
+}
+
+/// Draws the curves of `rows` against environment steps to a PNG at `path`, with the reference's
+/// reward curve (`reference`, as far as `rows` go) beside ours.
+pub fn write_png(
+    rows: &[CurveRow],
+    reference: &[(f64, f64)],
+    path: &Path,
+) -> Result<(), PlotError> {
     let err = |m: String| PlotError {
         path: path.display().to_string(),
         message: m,
@@ -59,40 +95,40 @@ pub fn write_png(rows: &[CurveRow], path: &Path) -> Result<(), PlotError> {
     root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
     let panels = root.split_evenly((2, 2));
     let x_max = rows.last().map_or(1.0, |r| r.steps as f64).max(1.0);
-    type Series<'a> = Vec<(&'a str, RGBColor, Box<dyn Fn(&CurveRow) -> f64 + 'a>)>;
+    let of = |f: fn(&CurveRow) -> f64| rows.iter().map(|r| (r.steps as f64, f(r))).collect();
+    let reference: Vec<(f64, f64)> = reference
+        .iter()
+        .copied()
+        .filter(|&(x, _)| x <= x_max)
+        .collect();
+    type Series<'a> = Vec<(&'a str, RGBColor, Vec<(f64, f64)>)>;
     let specs: Vec<(&str, Series)> = vec![
         (
             "episode reward",
-            vec![("reward", BLUE, Box::new(|r: &CurveRow| r.reward))],
+            vec![
+                ("reward", BLUE, of(|r| r.reward)),
+                ("reference (GST, std 1)", BLACK, reference),
+            ],
         ),
         (
             "episode cost vs limit",
             vec![
-                ("cost", RED, Box::new(|r: &CurveRow| r.cost)),
-                ("limit", BLACK, Box::new(|r: &CurveRow| r.cost_limit)),
+                ("cost", RED, of(|r| r.cost)),
+                ("limit", BLACK, of(|r| r.cost_limit)),
             ],
         ),
-        (
-            "lambda",
-            vec![("lambda", MAGENTA, Box::new(|r: &CurveRow| r.lambda))],
-        ),
+        ("lambda", vec![("lambda", MAGENTA, of(|r| r.lambda))]),
         (
             "success / collision rate",
-            vec![
-                ("SR", GREEN, Box::new(|r: &CurveRow| r.sr)),
-                ("CR", RED, Box::new(|r: &CurveRow| r.cr)),
-            ],
+            vec![("SR", GREEN, of(|r| r.sr)), ("CR", RED, of(|r| r.cr))],
         ),
     ];
     for (area, (title, series)) in panels.iter().zip(specs) {
         let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
-        for (_, _, f) in &series {
-            for r in rows {
-                let v = f(r);
-                if v.is_finite() {
-                    lo = lo.min(v);
-                    hi = hi.max(v);
-                }
+        for &(_, v) in series.iter().flat_map(|(_, _, points)| points) {
+            if v.is_finite() {
+                lo = lo.min(v);
+                hi = hi.max(v);
             }
         }
         if !lo.is_finite() {
@@ -117,12 +153,9 @@ pub fn write_png(rows: &[CurveRow], path: &Path) -> Result<(), PlotError> {
             .label_style((FONT_FAMILY, 14))
             .draw()
             .map_err(|e| err(e.to_string()))?;
-        for (name, color, f) in series {
+        for (name, color, points) in series.into_iter().filter(|(_, _, p)| !p.is_empty()) {
             chart
-                .draw_series(LineSeries::new(
-                    rows.iter().map(|r| (r.steps as f64, f(r))),
-                    color.stroke_width(2),
-                ))
+                .draw_series(LineSeries::new(points, color.stroke_width(2)))
                 .map_err(|e| err(e.to_string()))?
                 .label(name)
                 .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color));
@@ -136,4 +169,33 @@ pub fn write_png(rows: &[CurveRow], path: &Path) -> Result<(), PlotError> {
             .map_err(|e| err(e.to_string()))?;
     }
     root.present().map_err(|e| err(e.to_string()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_reference_curve_is_read_by_column_name_and_bad_rows_are_named() {
+        let dir = std::env::temp_dir().join(format!("sonic-plot-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let good = dir.join("progress.csv");
+        std::fs::write(
+            &good,
+            "misc/nupdates,misc/total_timesteps,fps,eprewmean\n20,80640,184,-17.5\n40,157440,179,-13.75\n",
+        )
+        .unwrap();
+        let curve = read_reference_curve(&good).unwrap();
+        assert_eq!(curve, vec![(80640.0, -17.5), (157440.0, -13.75)]);
+        let png = dir.join("curves.png");
+        write_png(&[CurveRow::default()], &curve, &png).unwrap();
+        assert!(std::fs::metadata(&png).unwrap().len() > 0);
+        std::fs::write(&good, "misc/total_timesteps,eprewmean\n80640,oops\n").unwrap();
+        let e = read_reference_curve(&good).unwrap_err().to_string();
+        assert!(e.contains("line 2"), "{e}");
+        std::fs::write(&good, "steps,reward\n1,2\n").unwrap();
+        let e = read_reference_curve(&good).unwrap_err().to_string();
+        assert!(e.contains("misc/total_timesteps"), "{e}");
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
 }

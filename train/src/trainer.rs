@@ -22,7 +22,7 @@ use rand_distr::{Distribution, StandardNormal};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 use sonic_models::observation::OBS_LEN;
-use sonic_sim::policy::{OrcaRobot, RobotPolicy};
+use sonic_sim::policy::RobotPolicy;
 use sonic_sim::sonic_env::{EnvError, SonicEnv};
 use sonic_sim::world::Event;
 
@@ -137,7 +137,7 @@ struct SlotState {
 
 struct Slot {
     env: SonicEnv,
-    expert: OrcaRobot,
+    expert: Option<Box<dyn RobotPolicy>>,
     rng: ChaCha8Rng,
     state: SlotState,
 }
@@ -307,7 +307,7 @@ impl Trainer {
                 let rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ (0xac7 << 32 | i as u64));
                 let mut slot = Slot {
                     env: template.clone(),
-                    expert: OrcaRobot::default(),
+                    expert: cfg.imitation.expert.robot(),
                     state: SlotState {
                         episode_seed: 0,
                         episodes_started: 0,
@@ -951,6 +951,9 @@ fn start_episode(slot: &mut Slot, cfg: &TrainConfig, env: usize) {
     slot.state.intrusion = 0.0;
     slot.state.mask = 0.0;
     slot.env.reset(slot.state.episode_seed);
+    if let Some(e) = slot.expert.as_mut() {
+        e.reset();
+    }
 }
 
 /// Samples an action around `mean`, steps the env, and resets it when the episode ends; with
@@ -970,11 +973,12 @@ fn step_slot(
     let action = [mean[0] + std * noise[0], mean[1] + std * noise[1]];
     // The log-prob is that of the unclipped sample (E "Action distribution"); the world clips.
     let logp = ppo::gaussian_log_prob(&action, &mean, std);
-    let expert = if label {
-        let v = slot.expert.act(slot.env.world());
-        [v.x, v.y]
-    } else {
-        [0.0; 2]
+    let expert = match slot.expert.as_mut().filter(|_| label) {
+        Some(e) => {
+            let v = e.act(slot.env.world());
+            [v.x, v.y]
+        }
+        None => [0.0; 2],
     };
     let out = slot.env.step(Vector2::new(action[0], action[1]));
     slot.state.actions.push(action);

@@ -21,7 +21,8 @@ use sonic_sim::world::{Scenario, WorldConfig};
 #[derive(Parser, Debug)]
 #[command(version, about)]
 struct Args {
-    /// Robot policy: orca, sf, straight or onnx:PATH (a policy exported by sonic-train).
+    /// Robot policy: orca, sf, straight, oracle (the privileged teacher, which sees the crowd's true
+    /// future) or onnx:PATH (a policy exported by sonic-train).
     #[arg(long, default_value = "orca")]
     policy: String,
     /// Scenario: in-distribution, rushing or social-force.
@@ -114,7 +115,8 @@ fn policy_factory(name: &str) -> Result<PolicyFactory, ConfigError> {
             }
         }));
     }
-    baseline(name).ok_or_else(|| ConfigError::new("policy", name, "one of orca, sf, straight"))?;
+    baseline(name)
+        .ok_or_else(|| ConfigError::new("policy", name, "one of orca, sf, straight, oracle"))?;
     let name = name.to_owned();
     // Checked just above, so every later call succeeds.
     Ok(Box::new(move || {
@@ -178,11 +180,13 @@ fn run(args: &Args) -> anyhow::Result<()> {
         table_row(&eval.policy, &scenario, &eval.mean, &eval.std)
     );
     let steps: u64 = eval.episodes.iter().map(|e| u64::from(e.steps)).sum();
+    let threads = rayon::current_num_threads();
     println!(
-        "{total} episodes in {elapsed:.1} s on {} threads: {:.1} episodes/s, {:.0} steps/s",
-        rayon::current_num_threads(),
+        "{total} episodes in {elapsed:.1} s on {threads} threads: {:.1} episodes/s, {:.0} steps/s, \
+         {:.3} ms per step and thread (decision + world step)",
         total as f64 / elapsed,
-        steps as f64 / elapsed
+        steps as f64 / elapsed,
+        1e3 * elapsed * threads as f64 / steps.max(1) as f64
     );
     let path = args.json.clone().unwrap_or_else(|| {
         let vis = if cfg.visible_robot { "-visible" } else { "" };

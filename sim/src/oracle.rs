@@ -1,0 +1,350 @@
+//! The privileged teacher (`oracle`): a sampling model-predictive planner that knows the crowd's
+//! true future. It is the headroom row of the results tables and the expert that labels the
+//! states a learner visits (issue 10).
+//!
+//! Each decision clones the world and rolls it forward: with the reference's invisible robot the
+//! humans ignore the robot, so one rollout serves every candidate plan; when humans can see the
+//! robot, the best candidates are each rolled through a clone of their own and scored again on
+//! the crowd that reacted to them. A candidate plan holds one velocity for a few steps, then heads
+//! straight for the goal at full speed. Plans that collide within the horizon are ruled out (or,
+//! when all do, the latest collision wins); among the rest the plan with the earliest estimated
+//! arrival wins, each step that intrudes on a person's next 1.25 s (the test's danger event,
+//! sonic-reference C.3) costing `DANGER_STEPS` steps of arrival time.
+//!
+//! What the teacher sees that a policy cannot: the other humans' intentions, including the random
+//! goal changes of the next few seconds (the clone carries the world's RNG). Goal changes and
+//! respawns are drawn clear of the robot's position, so the clone, whose robot stands still,
+//! can differ from the real future near the robot; the cache below notices and rolls again.
+
+use std::collections::VecDeque;
+use std::f64::consts::TAU;
+
+use nalgebra::Vector2;
+
+use crate::policy::{OrcaRobot, RobotPolicy};
+use crate::world::{MAX_HUMANS, World};
+
+/// Steps the planner looks ahead (2.5 s).
+const HORIZON: usize = 10;
+/// The test's danger window: a step intrudes when the robot is closer than `DANGER_DIST_PAD` plus
+/// its radius to a person's position in any of the next `DANGER_WINDOW` steps.
+const DANGER_WINDOW: usize = 5;
+/// The nominal human radius of the danger test (sonic-reference C.3, J.8).
+const DANGER_DIST_PAD: f64 = 0.3;
+/// Arrival steps one danger step costs.
+const DANGER_STEPS: f64 = 3.0;
+/// Safety margin added to the collision distance, and checked at mid-step too (the world only
+/// tests collisions at whole steps, where a fast pair can already have crossed).
+const COLLISION_MARGIN_M: f64 = 0.05;
+/// Headings of the candidate velocities.
+const HEADINGS: usize = 24;
+/// Candidate speeds, as fractions of the robot's maximum speed.
+const SPEEDS: [f64; 4] = [0.25, 0.5, 0.75, 1.0];
+/// Steps a candidate holds its velocity before heading for the goal.
+const HOLDS: [usize; 3] = [1, 3, HORIZON];
+/// Candidates rolled through their own clone when humans see the robot.
+const REACTIVE_CANDIDATES: usize = 8;
+/// Arrival steps by which the teacher of [`OracleRobot::teacher`] prefers the ORCA robot's
+/// velocity.
+const TEACHER_ORCA_PREFERENCE_STEPS: f64 = 2.0;
+
+/// Humans' positions and radii at one future step.
+type Crowd = heapless::Vec<(Vector2<f64>, f64), MAX_HUMANS>;
+
+/// One candidate plan: a velocity held for `hold` steps, then straight to the goal.
+#[derive(Clone, Copy, Debug)]
+struct Plan {
+    vel: Vector2<f64>,
+    hold: usize,
+}
+
+/// The planner. It keeps the last rollout of the crowd, so that consecutive decisions in one
+/// episode extend it by one step instead of rolling it again.
+#[derive(Clone, Debug, Default)]
+pub struct OracleRobot {
+    /// The clone at the last rolled step, the world's step count the rollout starts from, and the
+    /// crowd at steps 0..=HORIZON + DANGER_WINDOW from there.
+    cache: Option<(World, u32, VecDeque<Crowd>)>,
+    candidates: Vec<Plan>,
+    orca: OrcaRobot,
+    /// Arrival steps by which ORCA's velocity is preferred (0: not a candidate at all).
+    orca_preference_steps: f64,
+}
+
+fn crowd_of(world: &World) -> Crowd {
+    world.humans().iter().map(|h| (h.pos, h.radius_m)).collect()
+}
+
+impl OracleRobot {
+    /// The teacher for a student policy: where the ORCA robot's choice is safe on the true future
+    /// and at most `TEACHER_ORCA_PREFERENCE_STEPS` steps slower to arrive, it says what ORCA says
+    /// (a smoother function of what the student observes); elsewhere what the plan search found.
+    /// Measured on 200 episodes of test seed 0: SR 98.5 %, CR 1.5 % against 100 % / 0 % without.
+    pub fn teacher() -> Self {
+        Self {
+            orca_preference_steps: TEACHER_ORCA_PREFERENCE_STEPS,
+            ..Self::default()
+        }
+    }
+
+    /// Caches the crowd's future from `world`'s current state, steps 0..=HORIZON + DANGER_WINDOW,
+    /// with the robot standing still (the humans cannot see it): shifted by one step when the
+    /// world took the step the rollout foresaw, rolled again otherwise.
+    fn crowd_future(&mut self, world: &World) {
+        let now = crowd_of(world);
+        match self.cache.as_mut() {
+            Some((_, base, crowd)) if *base == world.steps() && crowd[0] == now => {}
+            Some((clone, base, crowd)) if *base + 1 == world.steps() && crowd[1] == now => {
+                crowd.pop_front();
+                clone.step(Vector2::zeros());
+                crowd.push_back(crowd_of(clone));
+                *base += 1;
+            }
+            _ => {
+                let mut clone = world.without_futures();
+                let crowd = rollout(&mut clone, |_| Vector2::zeros());
+                self.cache = Some((clone, world.steps(), crowd));
+            }
+        }
+    }
+
+    fn candidates(&mut self, max_speed: f64) -> &[Plan] {
+        if self.candidates.is_empty() {
+            self.candidates.push(Plan {
+                vel: Vector2::zeros(),
+                hold: HORIZON,
+            });
+            for &hold in &HOLDS {
+                for k in 0..HEADINGS {
+                    let a = TAU * k as f64 / HEADINGS as f64;
+                    for s in SPEEDS {
+                        self.candidates.push(Plan {
+                            vel: Vector2::new(a.cos(), a.sin()) * (s * max_speed),
+                            hold,
+                        });
+                    }
+                }
+            }
+        }
+        &self.candidates
+    }
+}
+
+/// Steps `clone` HORIZON + DANGER_WINDOW times with the robot action `action(k)` at step k, and
+/// returns the crowd at every step from the current one.
+fn rollout(clone: &mut World, action: impl Fn(usize) -> Vector2<f64>) -> VecDeque<Crowd> {
+    let mut crowd = VecDeque::with_capacity(HORIZON + DANGER_WINDOW + 1);
+    crowd.push_back(crowd_of(clone));
+    for k in 0..HORIZON + DANGER_WINDOW {
+        clone.step(action(k));
+        crowd.push_back(crowd_of(clone));
+    }
+    crowd
+}
+
+/// The robot's velocity at step `k` of `plan` from `pos`.
+fn plan_velocity(plan: Plan, k: usize, pos: Vector2<f64>, world: &World) -> Vector2<f64> {
+    if k < plan.hold {
+        return plan.vel;
+    }
+    let r = world.robot();
+    let to_goal = r.goal - pos;
+    let dist = to_goal.norm();
+    if dist == 0.0 {
+        return Vector2::zeros();
+    }
+    to_goal * (r.v_pref_mps.min(dist / world.config().dt_s) / dist)
+}
+
+/// The score of `plan` against the crowd's future (lower is better): a collision within the
+/// horizon scores above every safe plan, later collisions lower; a safe plan scores its estimated
+/// arrival step plus `DANGER_STEPS` per danger step.
+fn score(plan: Plan, world: &World, crowd: &VecDeque<Crowd>) -> f64 {
+    let r = world.robot();
+    let dt = world.config().dt_s;
+    let danger_dist = r.radius_m + DANGER_DIST_PAD;
+    let mut pos = r.pos;
+    let mut danger = 0.0;
+    for k in 1..=HORIZON {
+        let prev = pos;
+        pos += plan_velocity(plan, k - 1, pos, world) * dt;
+        let collides = crowd[k]
+            .iter()
+            .zip(&crowd[k - 1])
+            .any(|(&(h, hr), &(h0, _))| {
+                let min = r.radius_m + hr + COLLISION_MARGIN_M;
+                // A respawned human jumps: its mid-step position means nothing.
+                let mid_valid = (h - h0).norm() < 1.0;
+                (pos - h).norm() < min
+                    || (mid_valid && ((pos + prev) - (h + h0)).norm() < 2.0 * min)
+            });
+        if collides {
+            return 1e6 - k as f64;
+        }
+        if (pos - r.goal).norm() < r.radius_m {
+            return k as f64 + DANGER_STEPS * danger;
+        }
+        let intrudes = (k + 1..=k + DANGER_WINDOW).any(|m| {
+            crowd[m]
+                .iter()
+                .any(|&(h, _)| (pos - h).norm() < danger_dist)
+        });
+        if intrudes {
+            danger += 1.0;
+        }
+    }
+    HORIZON as f64 + (pos - r.goal).norm() / (r.v_pref_mps * dt) + DANGER_STEPS * danger
+}
+
+impl RobotPolicy for OracleRobot {
+    fn name(&self) -> String {
+        "oracle".into()
+    }
+
+    fn reset(&mut self) {
+        self.cache = None;
+    }
+
+    fn act(&mut self, world: &World) -> Vector2<f64> {
+        let max_speed = world.robot().v_pref_mps;
+        self.candidates(max_speed);
+        self.crowd_future(world);
+        let (Some((_, _, crowd)), plans) = (&self.cache, &self.candidates) else {
+            return Vector2::zeros();
+        };
+        let mut scored: Vec<(f64, Plan)> = Vec::with_capacity(plans.len() + HOLDS.len());
+        if self.orca_preference_steps > 0.0 {
+            let vel = self.orca.act(world);
+            scored.extend(HOLDS.map(|hold| {
+                let plan = Plan { vel, hold };
+                (score(plan, world, crowd) - self.orca_preference_steps, plan)
+            }));
+        }
+        scored.extend(plans.iter().map(|&p| (score(p, world, crowd), p)));
+        // Stable sort: ties keep the candidate order, so the choice is deterministic.
+        scored.sort_by(|a, b| a.0.total_cmp(&b.0));
+        if world.config().visible_robot {
+            // Humans react to the robot: score the best plans on the crowd that reacts to each.
+            let best = scored
+                .iter()
+                .take(REACTIVE_CANDIDATES)
+                .map(|&(_, plan)| {
+                    let mut clone = world.without_futures();
+                    let start = clone.robot().pos;
+                    let path = robot_path(plan, start, world);
+                    let crowd = rollout(&mut clone, |k| {
+                        path.get(k).copied().unwrap_or_else(Vector2::zeros)
+                    });
+                    (score(plan, world, &crowd), plan)
+                })
+                .min_by(|a, b| a.0.total_cmp(&b.0));
+            if let Some((_, plan)) = best {
+                return plan_velocity(plan, 0, world.robot().pos, world);
+            }
+        }
+        scored.first().map_or_else(Vector2::zeros, |&(_, plan)| {
+            plan_velocity(plan, 0, world.robot().pos, world)
+        })
+    }
+}
+
+/// The velocities `plan` applies at steps 0..HORIZON from `start`.
+fn robot_path(plan: Plan, start: Vector2<f64>, world: &World) -> Vec<Vector2<f64>> {
+    let dt = world.config().dt_s;
+    let mut pos = start;
+    (0..HORIZON)
+        .map(|k| {
+            let v = plan_velocity(plan, k, pos, world);
+            pos += v * dt;
+            v
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::world::{Event, Human, Robot, WorldConfig};
+
+    fn human(pos: Vector2<f64>, goal: Vector2<f64>) -> Human {
+        Human {
+            person_id: 0,
+            pos,
+            vel: Vector2::zeros(),
+            goal,
+            radius_m: 0.4,
+            v_pref_mps: 1.0,
+            pref_speed_mps: 1.0,
+            neighbor_dist_m: 10.0,
+            visible: true,
+            walked_m: 0.0,
+        }
+    }
+
+    /// Runs `policy` from a hand-built head-on encounter: the robot at (0, -4) heading for (0, 4),
+    /// a person walking the same line the other way. Returns the final event and the smallest
+    /// surface gap.
+    fn head_on(policy: &mut dyn RobotPolicy, visible_robot: bool) -> (Event, f64) {
+        let cfg = WorldConfig {
+            visible_robot,
+            ..WorldConfig::default()
+        };
+        let mut world = World::new(&cfg).unwrap();
+        let robot = Robot {
+            pos: Vector2::new(0.0, -4.0),
+            vel: Vector2::zeros(),
+            goal: Vector2::new(0.0, 4.0),
+            ..*world.robot()
+        };
+        let person = human(Vector2::new(0.0, 4.0), Vector2::new(0.0, -6.0));
+        world.set_scene(robot, &[person]).unwrap();
+        policy.reset();
+        let mut gap = f64::INFINITY;
+        loop {
+            let r = world.robot();
+            for h in world.humans() {
+                gap = gap.min((r.pos - h.pos).norm() - r.radius_m - h.radius_m);
+            }
+            let out = world.step(policy.act(&world));
+            if out.event.is_terminal() {
+                return (out.event, gap);
+            }
+        }
+    }
+
+    #[test]
+    fn the_oracle_steps_around_a_person_walking_head_on() {
+        // Straight to the goal meets the person: the encounter is a real one.
+        let (event, _) = head_on(&mut crate::policy::StraightRobot, false);
+        assert_eq!(event, Event::Collision);
+        for (name, oracle) in [
+            ("planner", OracleRobot::default()),
+            ("teacher", OracleRobot::teacher()),
+        ] {
+            for visible in [false, true] {
+                let (event, gap) = head_on(&mut oracle.clone(), visible);
+                assert_eq!(event, Event::ReachGoal, "{name}, visible robot {visible}");
+                assert!(
+                    gap > COLLISION_MARGIN_M - 1e-9,
+                    "{name}: gap {gap} m, visible robot {visible}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn candidates_cover_every_heading_speed_and_hold() {
+        let mut o = OracleRobot::default();
+        assert_eq!(
+            o.candidates(1.0).len(),
+            1 + HOLDS.len() * HEADINGS * SPEEDS.len()
+        );
+        let world = World::new(&WorldConfig::default()).unwrap();
+        let path = robot_path(o.candidates[1], world.robot().pos, &world);
+        assert_eq!(path.len(), HORIZON);
+        assert!(
+            path.iter()
+                .all(|v| v.norm() <= world.robot().v_pref_mps + 1e-12)
+        );
+    }
+}
