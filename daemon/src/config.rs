@@ -6,6 +6,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use sonic_models::actuation::ActuatorConfig;
 use sonic_models::pipeline::PerceptionConfig;
+use toml::Spanned;
+use toml::de::{DeTable, DeValue};
 
 /// The shipped configuration, which is also the set of defaults.
 pub const DEFAULT_TOML: &str = include_str!("../../config/sonicd.toml");
@@ -24,13 +26,21 @@ pub enum ConfigError {
     /// The file is not valid TOML or has unknown or mistyped fields.
     #[error("config {origin}: {message}")]
     Parse {
-        /// The file, or "embedded defaults".
+        /// The file (or "embedded defaults") and the line.
         origin: String,
-        /// The parser's message (it names the field and line).
+        /// The parser's message (it names the field).
         message: String,
     },
+    /// A value of a config file is out of its range.
+    #[error("config {origin}: {source}")]
+    Invalid {
+        /// The file that sets it and the line, or the last file laid over the defaults.
+        origin: String,
+        /// The [`ConfigError::Range`].
+        source: Box<ConfigError>,
+    },
     /// A value is out of its range.
-    #[error("config field `{field}` = {value}: expected {expected}")]
+    #[error("field `{field}` = {value}: expected {expected}")]
     Range {
         /// Dotted field name.
         field: String,
@@ -115,6 +125,8 @@ pub struct ModesConfig {
     pub long_range_ahead_m: f64,
     /// Teleop dead-man timeout.
     pub manual_timeout_s: f64,
+    /// Goals farther than this from the world origin are refused.
+    pub workspace_radius_m: f64,
 }
 
 /// Supervisor thresholds.
@@ -186,16 +198,72 @@ pub struct Config {
     pub perception: PerceptionConfig,
 }
 
-fn parse(origin: &str, text: &str) -> Result<toml::Table, ConfigError> {
-    text.parse::<toml::Table>().map_err(|e| ConfigError::Parse {
-        origin: origin.to_owned(),
-        message: e.message().to_owned(),
-    })
+/// `origin` and, when `span` is known, the line of `text` it starts on.
+fn place(origin: &str, text: &str, span: Option<std::ops::Range<usize>>) -> String {
+    match span {
+        Some(s) => {
+            let line = 1 + text.as_bytes()[..s.start.min(text.len())]
+                .iter()
+                .filter(|&&b| b == b'\n')
+                .count();
+            format!("{origin} line {line}")
+        }
+        None => origin.to_owned(),
+    }
 }
 
-/// Overlays a config file onto the defaults, table by table (also how `sonicd replay --config`
-/// overrides a recorded config).
-pub use sonic_sim::config::merge;
+/// Lays `over` onto `base` table by table, as `sonic_sim::config::merge` does, keeping where
+/// each value was written, so that an error in a value of `over` points into its own file.
+fn overlay<'i>(base: &mut DeTable<'i>, over: DeTable<'i>) {
+    for (key, value) in over {
+        let span = value.span();
+        match (
+            base.get_mut(key.get_ref().as_ref()).map(Spanned::get_mut),
+            value.into_inner(),
+        ) {
+            (Some(DeValue::Table(b)), DeValue::Table(o)) => overlay(b, o),
+            (_, v) => {
+                base.insert(key, Spanned::new(span, v));
+            }
+        }
+    }
+}
+
+/// Every value `text` sets, as its dotted field name and where the value is written.
+fn values(text: &str) -> Vec<(String, std::ops::Range<usize>)> {
+    fn walk(table: &DeTable, prefix: &str, out: &mut Vec<(String, std::ops::Range<usize>)>) {
+        for (key, value) in table {
+            let name = format!("{prefix}{}", key.get_ref());
+            if let DeValue::Table(t) = value.get_ref() {
+                walk(t, &format!("{name}."), out);
+            }
+            out.push((name, value.span()));
+        }
+    }
+    let mut out = Vec::new();
+    if let Ok(table) = DeTable::parse(text) {
+        walk(table.get_ref(), "", &mut out);
+    }
+    out
+}
+
+/// A parse error of the layer `(origin, text)`: its place, and the field whose value it is in
+/// when the message does not say (a type error quotes no name).
+fn parse_error(origin: &str, text: &str, e: &toml::de::Error) -> ConfigError {
+    let field = e.span().and_then(|at| {
+        values(text)
+            .into_iter()
+            .filter(|(_, s)| s.contains(&at.start))
+            .min_by_key(|(_, s)| s.len())
+    });
+    ConfigError::Parse {
+        origin: place(origin, text, e.span()),
+        message: match field {
+            Some((name, _)) => format!("`{name}`: {}", e.message()),
+            None => e.message().to_owned(),
+        },
+    }
+}
 
 fn range(field: &str, value: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
     if value.is_finite() && (lo..=hi).contains(&value) {
@@ -212,7 +280,7 @@ fn range(field: &str, value: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
 impl Config {
     /// The embedded defaults.
     pub fn embedded() -> Result<Self, ConfigError> {
-        Self::from_overrides("embedded defaults", "")
+        Self::from_layers(&[])
     }
 
     /// The defaults overlaid with the file at `path`.
@@ -226,16 +294,48 @@ impl Config {
 
     /// The defaults overlaid with `text` (TOML) from `origin`.
     pub fn from_overrides(origin: &str, text: &str) -> Result<Self, ConfigError> {
-        let mut table = parse("embedded defaults", DEFAULT_TOML)?;
-        merge(&mut table, parse(origin, text)?);
-        // Parsed from text, not from the table, so that a type error quotes the offending line.
-        let parse_err = |message: String| ConfigError::Parse {
-            origin: origin.to_owned(),
-            message,
+        Self::from_layers(&[(origin, text)])
+    }
+
+    /// The defaults overlaid with each `(origin, text)` in turn (a recording's config, then the
+    /// file `sonicd replay --config` lays over it). An error names the file that causes it and
+    /// the line there: after each layer the whole config is read again, so a layer that breaks
+    /// it is the one to blame.
+    pub fn from_layers(layers: &[(&str, &str)]) -> Result<Self, ConfigError> {
+        const EMBEDDED: &str = "embedded defaults";
+        let mut table = DeTable::parse(DEFAULT_TOML)
+            .map_err(|e| parse_error(EMBEDDED, DEFAULT_TOML, &e))?
+            .into_inner();
+        let read = |table: &DeTable, origin: &str, text: &str| {
+            let whole = toml::de::Deserializer::from(Spanned::new(0..0, table.clone()));
+            Config::deserialize(whole).map_err(|e| parse_error(origin, text, &e))
         };
-        let merged = toml::to_string(&table).map_err(|e| parse_err(e.to_string()))?;
-        let cfg: Config = toml::from_str(&merged).map_err(|e| parse_err(e.to_string()))?;
-        cfg.validate()?;
+        let mut cfg = read(&table, EMBEDDED, DEFAULT_TOML)?;
+        for &(origin, text) in layers {
+            let over = DeTable::parse(text).map_err(|e| parse_error(origin, text, &e))?;
+            overlay(&mut table, over.into_inner());
+            cfg = read(&table, origin, text)?;
+        }
+        cfg.validate().map_err(|e| {
+            let field = match &e {
+                ConfigError::Range { field, .. } => field.as_str(),
+                _ => "",
+            };
+            // The last layer that sets the field, or the last layer.
+            let origin = layers
+                .iter()
+                .rev()
+                .find_map(|&(origin, text)| {
+                    let (_, at) = values(text).into_iter().find(|(name, _)| name == field)?;
+                    Some(place(origin, text, Some(at)))
+                })
+                .or_else(|| layers.last().map(|&(origin, _)| origin.to_owned()))
+                .unwrap_or_else(|| EMBEDDED.to_owned());
+            ConfigError::Invalid {
+                origin,
+                source: Box::new(e),
+            }
+        })?;
         Ok(cfg)
     }
 
@@ -288,6 +388,7 @@ impl Config {
         crate::mode::initial_mode(&m.initial)?;
         range("modes.long_range_ahead_m", m.long_range_ahead_m, 0.5, 50.0)?;
         range("modes.manual_timeout_s", m.manual_timeout_s, 0.01, 10.0)?;
+        range("modes.workspace_radius_m", m.workspace_radius_m, 1.0, 1e4)?;
         let s = &self.supervisor;
         range(
             "supervisor.stale_scan_periods",

@@ -4,6 +4,7 @@
 //!   to back, printing the paper's metrics.
 //! - `sonicd node NAME`: one node as a process of its own, over the same iceoryx2 services.
 //! - `sonicd check-config`: validates the configuration and the model, then exits.
+//! - `sonicd replay LOG`, `sonicd recover BROKEN FIXED`: the recorder's logs.
 
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
@@ -15,8 +16,11 @@ use clap::{Parser, Subcommand};
 use sonic_sim::lidar::LidarConfig;
 use sonic_sim::metrics::{Summary, TABLE_HEADER, table_row};
 use sonic_sim::world::{Scenario, WorldConfig};
+use sonicd::cli::{self, BAD_INPUT, Verbosity};
 use sonicd::config::Config;
+use sonicd::record::node::SimRun;
 use sonicd::runtime::{self, Ctx, TopicOnly};
+use sonicd::signals;
 use sonicd::sim::{self, BaseDevice, Devices, LidarDevice, SimOptions};
 
 /// The SoNIC navigation daemon.
@@ -26,35 +30,37 @@ struct Args {
     /// Configuration file (TOML); fields left out keep the embedded defaults.
     #[arg(long, global = true)]
     config: Option<PathBuf>,
-    /// iceoryx2 configuration file (default: iceoryx2's own search, ./config/iceoryx2.toml first).
+    /// iceoryx2 configuration file (default: /etc/sonicd/iceoryx2.toml when installed, else the
+    /// embedded config/iceoryx2.toml; sonicctl looks the same way).
     #[arg(long, global = true)]
     ipc_config: Option<PathBuf>,
     /// Run against the simulator instead of the hardware.
     #[arg(long, global = true)]
     sim: bool,
     /// Simulation: episodes to run.
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = 20, requires = "sim",
+          value_parser = clap::value_parser!(u32).range(1..))]
     episodes: u32,
     /// Simulation: scenario (in-distribution, rushing, social-force).
-    #[arg(long, default_value = "in-distribution")]
+    #[arg(long, default_value = "in-distribution", requires = "sim")]
     scenario: String,
     /// Simulation: test seed.
-    #[arg(long, default_value_t = 0)]
+    #[arg(long, default_value_t = 0, requires = "sim")]
     seed: u32,
     /// Simulation: pace at wall-clock rate instead of as fast as the nodes go.
-    #[arg(long)]
+    #[arg(long, requires = "sim")]
     realtime: bool,
     /// Simulation: the nodes run as separate `sonicd node NAME --sim` processes.
-    #[arg(long)]
+    #[arg(long, requires = "sim")]
     external_nodes: bool,
     /// Simulation: the scans go straight onto `sonic/scan` (simulated) or through the RPLIDAR
     /// emulator over a pty to the lidar node's driver (emulated).
-    #[arg(long, value_enum, default_value_t)]
+    #[arg(long, value_enum, default_value_t, requires = "sim")]
     lidar: LidarDevice,
     /// Simulation: the simulator integrates the wheel commands (kinematic), or the actuation node
     /// drives the motor driver over a pty to the simulated ROSMASTER board, whose motion moves the
     /// robot (pty; runs at wall-clock rate).
-    #[arg(long, value_enum, default_value_t)]
+    #[arg(long, value_enum, default_value_t, requires = "sim")]
     base: BaseDevice,
     /// Record every topic to mcap, into this folder (the file named after the start time) or this
     /// file (`NAME.mcap`). Under --sim nothing is recorded without it (with --external-nodes, give
@@ -62,6 +68,8 @@ struct Args {
     /// here instead of `recorder.dir`, even with `recorder.enabled = false`.
     #[arg(long, global = true)]
     record: Option<PathBuf>,
+    #[command(flatten)]
+    verbosity: Verbosity,
     #[command(subcommand)]
     command: Option<Cmd>,
 }
@@ -80,28 +88,53 @@ enum Cmd {
         /// The recording's first file (the rotated `NAME-0001.mcap`, ... follow on their own).
         log: PathBuf,
     },
+    /// Copy what survives of a recording cut off by a kill (every complete chunk) into a
+    /// complete, indexed file that Foxglove opens at once.
+    Recover {
+        /// The damaged file.
+        broken: PathBuf,
+        /// The copy to write.
+        fixed: PathBuf,
+    },
     /// Check the configuration and the model, then exit.
     CheckConfig,
 }
 
+/// A `--sim` run that a signal stopped: its table covers the episodes that ended.
+#[derive(Debug, thiserror::Error)]
+#[error("stopped by {} after {done} of {of} episodes", signals::name(*signal))]
+struct Interrupted {
+    signal: i32,
+    done: usize,
+    of: u32,
+}
+
 fn main() -> ExitCode {
-    tracing_subscriber::fmt()
-        .with_writer(std::io::stderr)
-        .with_target(false)
-        .init();
+    let args: Args = cli::parse("sonicd");
+    if let Err(e) = args.verbosity.init_logging() {
+        eprintln!("sonicd: {e}");
+        return ExitCode::from(BAD_INPUT);
+    }
     // iceoryx2 logs to stdout on its own; keep it to errors unless IOX2_LOG_LEVEL says otherwise.
     iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
-    let args = Args::parse();
-    match run(&args) {
+    let stop = Arc::new(AtomicBool::new(false));
+    if let Err(e) = signals::take_termination_signals(stop.clone()) {
+        eprintln!("sonicd: taking SIGINT and SIGTERM: {e}");
+        return ExitCode::FAILURE;
+    }
+    match run(&args, stop) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("sonicd: {}", causes(&e));
+            if let Some(i) = e.downcast_ref::<Interrupted>() {
+                return ExitCode::from(128 + i.signal as u8);
+            }
             let bad_input = e.downcast_ref::<sonicd::config::ConfigError>().is_some()
                 || e.downcast_ref::<sonic_sim::ConfigError>().is_some()
                 || e.downcast_ref::<sonicd::replay::ReplayError>().is_some()
                 || e.downcast_ref::<sonicd::record::ReadError>().is_some();
             if bad_input {
-                ExitCode::from(2)
+                ExitCode::from(BAD_INPUT)
             } else {
                 ExitCode::FAILURE
             }
@@ -131,7 +164,19 @@ fn load_config(args: &Args) -> anyhow::Result<Config> {
     })
 }
 
-fn run(args: &Args) -> anyhow::Result<()> {
+fn run(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<()> {
+    let ctx = || context(args, stop.clone());
+    match &args.command {
+        Some(Cmd::Replay { log }) => replay(log, args.config.as_deref()),
+        Some(Cmd::Recover { broken, fixed }) => recover(broken, fixed),
+        Some(Cmd::CheckConfig) => check_config(&ctx()?),
+        Some(Cmd::Node { name }) => run_node(&ctx()?, name),
+        None if args.sim => run_sim(&ctx()?, args),
+        None => run_robot(&ctx()?),
+    }
+}
+
+fn context(args: &Args, stop: Arc<AtomicBool>) -> anyhow::Result<Ctx> {
     let mut cfg = load_config(args)?;
     match &args.record {
         Some(path) => {
@@ -141,19 +186,33 @@ fn run(args: &Args) -> anyhow::Result<()> {
         None if args.sim => cfg.recorder.enabled = false,
         None => {}
     }
-    let ctx = Ctx {
+    Ok(Ctx {
         cfg,
-        ipc_config: args.ipc_config.clone(),
+        ipc_config: cli::ipc_config(args.ipc_config.as_deref()),
         sim: args.sim,
-        stop: Arc::new(AtomicBool::new(false)),
-    };
-    match &args.command {
-        Some(Cmd::CheckConfig) => check_config(&ctx),
-        Some(Cmd::Node { name }) => run_node(&ctx, name),
-        Some(Cmd::Replay { log }) => replay(log, args.config.as_deref()),
-        None if args.sim => run_sim(&ctx, args),
-        None => run_robot(&ctx),
-    }
+        sim_run: args.sim.then(|| SimRun {
+            scenario: args.scenario.clone(),
+            test_seed: args.seed,
+            episodes: args.episodes,
+        }),
+        stop,
+    })
+}
+
+fn recover(broken: &Path, fixed: &Path) -> anyhow::Result<()> {
+    let done = sonicd::record::recover(broken, fixed)?;
+    println!(
+        "{}: {} messages{} -> {}",
+        broken.display(),
+        done.messages,
+        if done.truncated {
+            " (cut off: the complete chunks)"
+        } else {
+            ""
+        },
+        fixed.display()
+    );
+    Ok(())
 }
 
 fn replay(log: &Path, overrides: Option<&Path>) -> anyhow::Result<()> {
@@ -309,6 +368,14 @@ fn run_sim(ctx: &Ctx, args: &Args) -> anyhow::Result<()> {
     if ctx.cfg.realtime.in_sim {
         sonicd::rt::apply(&ctx.cfg.realtime);
     }
+    // The recorder in this process writes the file named here, so that the end can name it.
+    let mut ctx = ctx.clone();
+    let recording = (ctx.cfg.recorder.enabled && !args.external_nodes).then(|| {
+        let file = sonicd::record::node::first_file(&ctx.cfg.recorder.dir);
+        ctx.cfg.recorder.dir = file.clone();
+        file
+    });
+    let ctx = &ctx;
     let devices = Devices::open(&opts, &ctx.cfg)?;
     let mut threads = Vec::new();
     if !args.external_nodes {
@@ -333,31 +400,48 @@ fn run_sim(ctx: &Ctx, args: &Args) -> anyhow::Result<()> {
         })?);
     }
     let started = std::time::Instant::now();
-    let result = sim::run(
-        ctx,
-        &opts,
-        &devices,
-        |e| tracing::info!(outcome = ?e.outcome, time_s = e.time_s, "episode"),
+    let bar = indicatif::ProgressBar::new(u64::from(opts.episodes)).with_style(
+        indicatif::ProgressStyle::with_template(
+            "{elapsed_precise} [{bar:30}] {pos}/{len} episodes, {msg} (eta {eta})",
+        )?,
     );
+    let mut episodes = Vec::with_capacity(opts.episodes as usize);
+    let result = sim::run(ctx, &opts, &devices, |e| {
+        tracing::debug!(outcome = ?e.outcome, time_s = e.time_s, "episode");
+        episodes.push(e.clone());
+        let so_far = Summary::of(&episodes);
+        bar.set_message(format!("SR {:.1} %, CR {:.1} %", so_far.sr, so_far.cr));
+        bar.inc(1);
+    });
+    bar.finish_and_clear();
     ctx.stop.store(true, Ordering::Relaxed);
     join(threads)?;
-    let episodes = result?;
+    let interrupted = signals::caught().map(|signal| Interrupted {
+        signal,
+        done: episodes.len(),
+        of: opts.episodes,
+    });
+    if interrupted.is_none() {
+        result?;
+    }
     let s = Summary::of(&episodes);
     let steps: u32 = episodes.iter().map(|e| e.steps).sum();
     println!("{TABLE_HEADER}");
     println!(
         "{}",
-        table_row(
-            &opts.stack_name(),
-            opts.world.scenario.name(),
-            &s,
-            &Summary::default()
-        )
+        table_row(&opts.stack_name(), opts.world.scenario.name(), &s, None)
     );
     println!(
         "{} episodes, {steps} steps in {:.1} s",
         episodes.len(),
         started.elapsed().as_secs_f64()
     );
-    Ok(())
+    if let Some(file) = recording {
+        let file = file.display();
+        println!(
+            "recorded {file}: open it in Foxglove with `foxglove-studio {file}` (or \
+             app.foxglove.dev, Open local file); `sonicd replay {file}` checks it"
+        );
+    }
+    interrupted.map_or(Ok(()), |i| Err(i.into()))
 }

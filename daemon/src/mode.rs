@@ -43,6 +43,7 @@ pub struct ModeState {
     teleop_s: f64,
     ahead_m: f64,
     timeout_s: f64,
+    workspace_m: f64,
     /// Set when the goal or mode changed: the policy's memory starts afresh.
     changed: bool,
 }
@@ -58,6 +59,7 @@ impl ModeState {
             teleop_s: f64::NEG_INFINITY,
             ahead_m: cfg.long_range_ahead_m,
             timeout_s: cfg.manual_timeout_s,
+            workspace_m: cfg.workspace_radius_m,
             changed: true,
         })
     }
@@ -68,12 +70,14 @@ impl ModeState {
     }
 
     /// Applies an operator command received at `now_s` with the robot at `robot`. Estop and reset
-    /// are the supervisor's; here they change nothing. Returns whether the mode or goal changed.
+    /// are the supervisor's; here they change nothing; a goal that is not finite or lies outside
+    /// the workspace, and a teleop velocity that is not finite, are dropped. Returns whether the
+    /// mode or goal changed.
     pub fn apply(&mut self, cmd: &Command, now_s: f64, robot: Vector2<f64>) -> bool {
         let xy = Vector2::new(f64::from(cmd.xy[0]), f64::from(cmd.xy[1]));
         let before = (self.mode, self.goal, self.lateral_m);
         match CommandKind::from_u32(cmd.kind) {
-            Some(CommandKind::Goal) if xy.x.is_finite() && xy.y.is_finite() => {
+            Some(CommandKind::Goal) if xy.norm() <= self.workspace_m => {
                 self.mode = Mode::Goal;
                 self.goal = xy;
             }

@@ -3,9 +3,11 @@
 //! Every ipc message is written twice: on its raw channel (topic = the iceoryx2 service name,
 //! encoding [`RAW_ENCODING`], packed little-endian fields; see [`codec`]) from which replay recovers
 //! it bit-identically, and, for the ones Foxglove can draw, on a `foxglove/*` channel as JSON with
-//! Foxglove's official JSON Schema (see [`foxglove`]). The mcap log time and publish time of both
-//! are the message's `header.stamp_ns` (simulated time under `--sim`, the monotonic clock on the
-//! robot).
+//! Foxglove's official JSON Schema (see [`foxglove`]). The mcap publish time of both is the
+//! message's `header.stamp_ns` (simulated time under `--sim`, the monotonic clock on the robot),
+//! and so is the log time, except that a channel's log time never goes back: the messages of
+//! several publishers on one topic (`sonic/health`) can reach the recorder a little out of order,
+//! and such a message is logged at its channel's latest log time.
 //!
 //! Durability: chunks are zstd-compressed in memory and reach the file whole, and the file is
 //! flushed to the kernel as soon as a chunk has been written; a chunk is also closed early once
@@ -239,6 +241,8 @@ struct OpenFile {
     /// Log time of the last flush (`None` until the first message, so that the first chunk is
     /// not closed at once because the clock does not start at 0).
     flushed_log_ns: Option<u64>,
+    /// The latest log time of each channel, by channel id.
+    channel_log_ns: Vec<u64>,
 }
 
 /// Writes the ipc messages to rotating mcap files; see the module documentation.
@@ -403,6 +407,7 @@ impl Recorder {
             channels: Channels { raw, fox },
             flushed_at: 0,
             flushed_log_ns: None,
+            channel_log_ns: vec![0; usize::from(raw.iter().chain(&fox).max().map_or(0, |m| m + 1))],
         });
         Ok(())
     }
@@ -657,7 +662,8 @@ fn closed(files: &[PathBuf]) -> RecordError {
     }
 }
 
-/// Writes `data` on channel `id` of `file`, stamped `stamp_ns` (log and publish time).
+/// Writes `data` on channel `id` of `file`, published at `stamp_ns` and logged then or at the
+/// channel's latest log time, whichever is later (see the module documentation).
 fn put(
     file: &mut OpenFile,
     id: u16,
@@ -666,11 +672,13 @@ fn put(
     stamp_ns: u64,
     data: &[u8],
 ) -> Result<(), RecordError> {
+    let log_ns = &mut file.channel_log_ns[usize::from(id)];
+    *log_ns = (*log_ns).max(stamp_ns);
     let header = MessageHeader {
         channel_id: id,
         // mcap sequences are 32 bits; the full sequence is in the raw message.
         sequence: seq as u32,
-        log_time: stamp_ns,
+        log_time: *log_ns,
         publish_time: stamp_ns,
     };
     file.writer

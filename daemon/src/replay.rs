@@ -401,25 +401,17 @@ fn recording_files(log: &Path) -> Result<Vec<PathBuf>, ReplayError> {
 
 /// The config to replay with: the recorded one, with the file `overrides` laid over it.
 fn replay_config(info: &RunInfo, overrides: Option<&Path>) -> anyhow::Result<(Config, String)> {
-    let mut table: toml::Table = info
-        .config_toml
-        .parse()
-        .context("the recorded config is not valid TOML")?;
-    let mut origin = "as recorded".to_owned();
-    if let Some(path) = overrides {
-        let text = std::fs::read_to_string(path)
-            .with_context(|| format!("reading the config {}", path.display()))?;
-        let over = text
-            .parse::<toml::Table>()
-            .map_err(|e| config::ConfigError::Parse {
-                origin: path.display().to_string(),
-                message: e.to_string(),
-            })?;
-        config::merge(&mut table, over);
-        origin = format!("as recorded, overridden by {}", path.display());
-    }
-    let merged = toml::to_string(&table).context("writing the merged config")?;
-    Ok((Config::from_overrides(&origin, &merged)?, origin))
+    let recorded = ("the recorded config", info.config_toml.as_str());
+    let Some(path) = overrides else {
+        return Ok((Config::from_layers(&[recorded])?, "as recorded".to_owned()));
+    };
+    let text = std::fs::read_to_string(path).map_err(|source| config::ConfigError::Read {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    let origin = path.display().to_string();
+    let cfg = Config::from_layers(&[recorded, (&origin, &text)])?;
+    Ok((cfg, format!("as recorded, overridden by {origin}")))
 }
 
 /// Replays the recording that starts at `log`; see the module documentation.

@@ -11,7 +11,6 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use iceoryx2::prelude::*;
-use iceoryx2::waitset::WaitSetRunResult;
 use sonic_ipc::services::*;
 use sonic_ipc::{self as ipc, Health, NodeId, StageLatency, Svc};
 
@@ -46,7 +45,9 @@ pub struct Ctx {
     pub ipc_config: Option<PathBuf>,
     /// Lockstep with the simulator's clock instead of the monotonic clock.
     pub sim: bool,
-    /// Set to stop every node.
+    /// Under `--sim`, the episodes asked for (for the recording's metadata).
+    pub sim_run: Option<crate::record::node::SimRun>,
+    /// Set to stop every node (by [`crate::signals`] on SIGINT and SIGTERM).
     pub stop: Arc<AtomicBool>,
 }
 
@@ -61,14 +62,21 @@ impl Ctx {
     fn stopped(&self) -> bool {
         self.stop.load(Ordering::Relaxed)
     }
+
+    /// Now on the run's one clock, for what a node says besides its outputs (health reports,
+    /// start-up): under `--sim` the simulated time of the node's newest output (`newest_ns`, 0
+    /// before its first), on the robot the monotonic clock.
+    fn run_now_ns(&self, newest_ns: u64) -> u64 {
+        if self.sim { newest_ns } else { monotonic_ns() }
+    }
 }
 
 trait Waitable: SynchronousMultiplexing + Debug {}
 impl<T: SynchronousMultiplexing + Debug> Waitable for T {}
 
 /// Runs `wake` whenever one of `triggers` has data, and at least every `period` (when given) or
-/// every 100 ms, until the context stops or the process gets SIGINT/SIGTERM. `wake` receives
-/// whether the period elapsed.
+/// every 100 ms, until the context stops (SIGINT and SIGTERM stop it: [`crate::signals`], not
+/// iceoryx2's handler). `wake` receives whether the period elapsed.
 fn serve(
     ctx: &Ctx,
     triggers: &[&dyn Waitable],
@@ -76,7 +84,7 @@ fn serve(
     mut wake: impl FnMut(bool) -> anyhow::Result<()>,
 ) -> anyhow::Result<()> {
     let ws = WaitSetBuilder::new()
-        .signal_handling_mode(SignalHandlingMode::HandleTerminationRequests)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<Svc>()
         .map_err(|e| anyhow::anyhow!("creating a WaitSet: {e:?}"))?;
     let mut guards = Vec::with_capacity(triggers.len());
@@ -92,13 +100,10 @@ fn serve(
         let timeout = next.map_or(idle, |n| {
             n.saturating_duration_since(Instant::now()).min(idle)
         });
-        match ws.wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout) {
-            Ok(WaitSetRunResult::TerminationRequest | WaitSetRunResult::Interrupt) => {
-                ctx.stop.store(true, Ordering::Relaxed);
-                break;
-            }
-            Ok(_) => {}
-            Err(e) => anyhow::bail!("waiting: {e:?}"),
+        if let Err(e) =
+            ws.wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout)
+        {
+            anyhow::bail!("waiting: {e:?}");
         }
         let ticked = match (next, period) {
             (Some(n), Some(p)) if Instant::now() >= n => {
@@ -195,27 +200,30 @@ impl LatencyWindow {
     }
 }
 
-/// Once a second: the node's latency report, which doubles as its heartbeat.
+/// Once a second: the node's latency report, which doubles as its heartbeat, stamped as
+/// [`Ctx::health_ns`] says.
 fn heartbeat(
+    ctx: &Ctx,
     health: &ipc::Outbox<Health>,
     lat: &mut LatencyWindow,
     id: NodeId,
+    newest_ns: u64,
 ) -> anyhow::Result<()> {
-    if let Some(h) = lat.report(id, monotonic_ns()) {
+    if let Some(h) = lat.report(id, ctx.run_now_ns(newest_ns)) {
         health.publish(&h)?;
     }
     Ok(())
 }
 
 /// Tells the others (and the simulator, which waits for everybody) that `id` is up.
-fn announce(health: &ipc::Outbox<Health>, id: NodeId) -> anyhow::Result<()> {
+fn announce(ctx: &Ctx, health: &ipc::Outbox<Health>, id: NodeId) -> anyhow::Result<()> {
     let mut h = Health {
         node: id as u32,
         ..Health::default()
     };
-    h.header.stamp_ns = monotonic_ns();
+    h.header.stamp_ns = ctx.run_now_ns(0);
     health.publish(&h)?;
-    tracing::info!(node = id.name(), "ready");
+    tracing::debug!(node = id.name(), "ready");
     Ok(())
 }
 
@@ -235,7 +243,7 @@ pub fn perception(ctx: &Ctx) -> anyhow::Result<()> {
         Box::<ipc::Tracks>::default(),
     );
     let mut lat = LatencyWindow::new("perception", Duration::from_millis(50));
-    announce(&health, NodeId::Perception)?;
+    announce(ctx, &health, NodeId::Perception)?;
     serve(ctx, &[&scans], None, |_| {
         let mut result = Ok(());
         scans.drain(|scan| {
@@ -250,7 +258,13 @@ pub fn perception(ctx: &Ctx) -> anyhow::Result<()> {
                 .and_then(|()| tracks_out.publish(&tracks));
         })?;
         result?;
-        heartbeat(&health, &mut lat, NodeId::Perception)
+        heartbeat(
+            ctx,
+            &health,
+            &mut lat,
+            NodeId::Perception,
+            tracks.header.stamp_ns,
+        )
     })
 }
 
@@ -262,7 +276,7 @@ pub fn prediction(ctx: &Ctx) -> anyhow::Result<()> {
     let mut core = PredictionCore::new(&ctx.cfg.perception)?;
     let mut preds = Box::<ipc::Predictions>::default();
     let mut lat = LatencyWindow::new("prediction", Duration::from_millis(20));
-    announce(&health, NodeId::Prediction)?;
+    announce(ctx, &health, NodeId::Prediction)?;
     serve(ctx, &[&tracks], None, |_| {
         let mut result = Ok(());
         tracks.drain(|t| {
@@ -272,7 +286,13 @@ pub fn prediction(ctx: &Ctx) -> anyhow::Result<()> {
             result = out.publish(&preds);
         })?;
         result?;
-        heartbeat(&health, &mut lat, NodeId::Prediction)
+        heartbeat(
+            ctx,
+            &health,
+            &mut lat,
+            NodeId::Prediction,
+            preds.header.stamp_ns,
+        )
     })
 }
 
@@ -304,7 +324,7 @@ pub fn decision(ctx: &Ctx) -> anyhow::Result<()> {
     let mut latest: Option<Box<ipc::Predictions>> = None;
     let mut lat = LatencyWindow::new("decision", Duration::from_secs_f64(dt / 2.0));
     let period = (!ctx.sim).then(|| Duration::from_secs_f64(dt));
-    announce(&health, NodeId::Decision)?;
+    announce(ctx, &health, NodeId::Decision)?;
     serve(ctx, &[&preds_in, &commands], period, |ticked| {
         // Predictions first: the odometry and the goal they are to be decided with were published
         // before them, so both are in by the time they are read below, whatever the wake-ups'
@@ -333,7 +353,8 @@ pub fn decision(ctx: &Ctx) -> anyhow::Result<()> {
             lat.record(start);
             out.publish(&d)?;
         }
-        if let Some(mut h) = lat.report(NodeId::Decision, monotonic_ns()) {
+        let newest_ns = latest.as_ref().map_or(0, |p| p.header.stamp_ns);
+        if let Some(mut h) = lat.report(NodeId::Decision, ctx.run_now_ns(newest_ns)) {
             h.mode = core.modes.mode() as u32;
             health.publish(&h)?;
         }
@@ -372,7 +393,15 @@ pub fn supervisor(ctx: &Ctx) -> anyhow::Result<()> {
             let names: Vec<&str> = ipc::Fault::in_bits(v.faults)
                 .map(ipc::Fault::name)
                 .collect();
-            tracing::warn!(faults = ?names, "supervisor faults changed");
+            // A warning when a fault is raised; faults clearing and the person-too-close stop
+            // (the robot working as meant) are news, and under --sim every change is a detail
+            // of the run (-v).
+            let raised = v.faults & !last_faults & !(ipc::Fault::PersonTooClose as u32);
+            match (ctx.sim, raised != 0) {
+                (true, _) => tracing::debug!(faults = ?names, "supervisor faults changed"),
+                (false, true) => tracing::warn!(faults = ?names, "supervisor faults changed"),
+                (false, false) => tracing::info!(faults = ?names, "supervisor faults changed"),
+            }
             last_faults = v.faults;
         }
         out.publish(&v)?;
@@ -382,8 +411,9 @@ pub fn supervisor(ctx: &Ctx) -> anyhow::Result<()> {
     let triggers: [&dyn Waitable; 7] = [
         &scans, &odoms, &tracks, &preds, &decisions, &commands, &clock,
     ];
-    announce(&out, NodeId::Supervisor)?;
+    announce(ctx, &out, NodeId::Supervisor)?;
     let mut ticks = heapless::Vec::<ipc::Header, 16>::new();
+    let mut newest_ns = 0;
     serve(ctx, &triggers, period, |ticked| {
         // The clock first, then the data, newest stage first: whatever a tick or a stage's output
         // was computed after is already in by the time it is read, so under `--sim` each verdict
@@ -405,6 +435,7 @@ pub fn supervisor(ctx: &Ctx) -> anyhow::Result<()> {
         }
         for tick in &ticks {
             verdict(&mut core, &mut lat, tick)?;
+            newest_ns = tick.stamp_ns;
         }
         if ticked {
             let now = monotonic_ns();
@@ -415,7 +446,7 @@ pub fn supervisor(ctx: &Ctx) -> anyhow::Result<()> {
             };
             verdict(&mut core, &mut lat, &tick)?;
         }
-        heartbeat(&out, &mut lat, NodeId::Supervisor)
+        heartbeat(ctx, &out, &mut lat, NodeId::Supervisor, newest_ns)
     })
 }
 
@@ -462,6 +493,7 @@ pub fn actuation(ctx: &Ctx, sink: Option<&mut dyn WheelSink>) -> anyhow::Result<
         Duration::from_secs_f64(ctx.cfg.actuation_period_s() / 2.0),
     );
     let period = (!ctx.sim).then(|| Duration::from_secs_f64(ctx.cfg.actuation_period_s()));
+    let mut newest_ns = 0;
     let mut step = |now_ns: u64,
                     faults: u32,
                     decision: &ipc::Decision,
@@ -475,7 +507,7 @@ pub fn actuation(ctx: &Ctx, sink: Option<&mut dyn WheelSink>) -> anyhow::Result<
         out.publish(&cmd)?;
         Ok(())
     };
-    announce(&health, NodeId::Actuation)?;
+    announce(ctx, &health, NodeId::Actuation)?;
     serve(ctx, &[&verdicts], period, |ticked| {
         // The verdict first: the decision and odometry of its control period came before it,
         // so they are in by the time they are read below, whatever the wake-ups' timing.
@@ -495,7 +527,8 @@ pub fn actuation(ctx: &Ctx, sink: Option<&mut dyn WheelSink>) -> anyhow::Result<
         match verdict {
             Some(v) => {
                 last_verdict = Instant::now();
-                step(v.header.stamp_ns, v.faults, &decision, &odom, &mut lat)?;
+                newest_ns = v.header.stamp_ns;
+                step(newest_ns, v.faults, &decision, &odom, &mut lat)?;
             }
             None if ticked && last_verdict.elapsed() > dead => {
                 step(
@@ -508,7 +541,7 @@ pub fn actuation(ctx: &Ctx, sink: Option<&mut dyn WheelSink>) -> anyhow::Result<
             }
             None => {}
         }
-        heartbeat(&health, &mut lat, NodeId::Actuation)
+        heartbeat(ctx, &health, &mut lat, NodeId::Actuation, newest_ns)
     })
 }
 
@@ -543,7 +576,7 @@ pub fn lidar(ctx: &Ctx, mut feed: Option<&mut dyn LidarFeed>) -> anyhow::Result<
     let port = config.port.clone();
     let mut driver = LidarDriver::spawn(config)
         .with_context(|| format!("devices.lidar = {}", port.display()))?;
-    announce(&health, NodeId::Lidar)?;
+    announce(ctx, &health, NodeId::Lidar)?;
     let mut scan = sonic_models::Scan::default();
     let mut msg = Box::<ipc::Scan>::default();
     let mut lat = LatencyWindow::new("lidar", Duration::from_millis(20));
@@ -579,7 +612,7 @@ pub fn lidar(ctx: &Ctx, mut feed: Option<&mut dyn LidarFeed>) -> anyhow::Result<
             }
             Err(e) => tracing::debug!(error = %e, "no scan"),
         }
-        heartbeat(&health, &mut lat, NodeId::Lidar)?;
+        heartbeat(ctx, &health, &mut lat, NodeId::Lidar, msg.header.stamp_ns)?;
     }
     Ok(())
 }
@@ -591,23 +624,23 @@ pub fn lidar(ctx: &Ctx, mut feed: Option<&mut dyn LidarFeed>) -> anyhow::Result<
 /// so nothing is lost at any speed; on the robot the subscriber buffers hold the 80 ms that 4
 /// samples at 50 Hz last, which a recorder at under 1 % of a core never lags by.
 pub fn recorder(ctx: &Ctx) -> anyhow::Result<()> {
-    use crate::record::node::{Notes, RUN_METADATA, RunInfo, Taps, target};
+    use crate::record::node::{Notes, RUN_METADATA, RunInfo, Taps, target, unix_now_s};
     use crate::record::{LogLevel, Recorder, RecorderConfig};
     let node = ctx.node(NodeId::Recorder)?;
     let taps = Taps::open(&node)?;
     let (progress, health) = (RECORDED.outbox(&node)?, HEALTH.outbox(&node)?);
-    let unix_s = std::time::SystemTime::now()
-        .duration_since(std::time::UNIX_EPOCH)
-        .map_or(0, |d| d.as_secs());
-    let (dir, base) = target(&ctx.cfg.recorder.dir, unix_s);
+    let (dir, base) = target(&ctx.cfg.recorder.dir, unix_now_s());
     let config = RecorderConfig {
         max_file_bytes: ctx.cfg.recorder.max_file_mb << 20,
         ..RecorderConfig::default()
     };
     let mut rec = Recorder::create(&dir, &base, config)
         .with_context(|| format!("recorder.dir = {}", ctx.cfg.recorder.dir.display()))?;
-    rec.add_metadata(RUN_METADATA, RunInfo::of(&ctx.cfg, ctx.sim)?.to_metadata())?;
-    let mut last_ns = if ctx.sim { 0 } else { monotonic_ns() };
+    rec.add_metadata(
+        RUN_METADATA,
+        RunInfo::of(&ctx.cfg, ctx.sim_run.as_ref())?.to_metadata(),
+    )?;
+    let mut last_ns = ctx.run_now_ns(0);
     rec.log(LogLevel::Info, "recorder", "recording started", last_ns)?;
     tracing::info!(path = %rec.current_path().display(), "recording");
     let mut notes = Notes::default();
@@ -628,7 +661,7 @@ pub fn recorder(ctx: &Ctx) -> anyhow::Result<()> {
         &t.health,
         &t.clock,
     ];
-    announce(&health, NodeId::Recorder)?;
+    announce(ctx, &health, NodeId::Recorder)?;
     let served = serve(ctx, &triggers, None, |_| {
         let start = Instant::now();
         if let Some(stamp_ns) = taps.drain(&mut rec, &mut notes)? {
@@ -639,7 +672,7 @@ pub fn recorder(ctx: &Ctx) -> anyhow::Result<()> {
             })?;
         }
         lat.record(start);
-        heartbeat(&health, &mut lat, NodeId::Recorder)
+        heartbeat(ctx, &health, &mut lat, NodeId::Recorder, last_ns)
     });
     // What the others published while stopping, then the summary and footer.
     if let Some(stamp_ns) = taps.drain(&mut rec, &mut notes)? {

@@ -33,6 +33,7 @@ fn ctx(ipc_config: PathBuf) -> Ctx {
         cfg: Config::embedded().unwrap(),
         ipc_config: Some(ipc_config),
         sim: false,
+        sim_run: None,
         stop: Arc::new(AtomicBool::new(false)),
     }
 }

@@ -130,6 +130,11 @@ fn a_recorded_sim_run_reads_back_with_its_schemas() {
     let log = &logs[0];
     let name = log.file_name().unwrap().to_string_lossy();
     assert!(name.starts_with("sonicd-20"), "{name}");
+    // The end of the run says where the log is and how to open it.
+    assert!(
+        recorded.contains(&format!("foxglove-studio {}", log.display())),
+        "{recorded}"
+    );
 
     // Every channel has its schema: the raw ones and the Foxglove ones.
     let bytes = std::fs::read(log).unwrap();
@@ -166,9 +171,14 @@ fn a_recorded_sim_run_reads_back_with_its_schemas() {
         .expect("run metadata");
     let info = RunInfo::from_metadata(&meta).unwrap();
     assert!(info.sim);
+    let run = info.sim_run.expect("the episodes in the metadata");
+    assert_eq!(
+        (run.scenario.as_str(), run.test_seed, run.episodes),
+        ("in-distribution", 0, 2)
+    );
     let cfg = Config::from_overrides("recorded", &info.config_toml).unwrap();
     let mut want = Config::embedded().unwrap();
-    want.recorder.dir = dir.clone();
+    want.recorder.dir = log.clone();
     assert_eq!(cfg, want);
 
     // Counts: one detection, track, prediction and decision message per scan; one odometry,
@@ -192,6 +202,35 @@ fn a_recorded_sim_run_reads_back_with_its_schemas() {
     assert_eq!(count(Kind::Wheels), ticks);
     assert_eq!(all.iter().filter(|m| verdict(m)).count(), ticks);
     assert_eq!(count(Kind::Command), 2);
+
+    // One clock: every channel's log times go forward and lie inside the run, simulated time
+    // from 0 to the last tick (the host's monotonic clock, seconds since boot, would not).
+    let last_tick = all
+        .iter()
+        .filter(|m| m.kind() == Kind::Clock)
+        .map(|m| m.header().stamp_ns)
+        .max()
+        .unwrap();
+    let mut newest: BTreeMap<String, u64> = BTreeMap::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        let topic = &m.channel.topic;
+        assert!(
+            m.log_time <= last_tick,
+            "{topic} at {} ns, after the last tick at {last_tick} ns",
+            m.log_time
+        );
+        let before = newest.entry(topic.clone()).or_default();
+        assert!(
+            m.log_time >= *before,
+            "{topic} goes back from {before} to {} ns",
+            m.log_time
+        );
+        *before = m.log_time;
+    }
+    for m in all.iter().filter(|m| m.kind() == Kind::Health) {
+        assert!(m.header().stamp_ns <= last_tick, "{m:?}");
+    }
     // The Foxglove renderings go with them, and the log channel has the run's start and end.
     let stats = summary.stats.as_ref().unwrap();
     let on = |topic: &str| {

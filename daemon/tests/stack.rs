@@ -37,6 +37,6 @@ fn the_stack_in_one_thread_gives_the_metrics_of_sonicd_sim() {
     while episodes.len() < EPISODES {
         episodes.extend(step(&mut stack, &mut sim));
     }
-    let row = table_row("stack", "", &Summary::of(&episodes), &Summary::default());
+    let row = table_row("stack", "", &Summary::of(&episodes), None);
     assert_eq!(numbers(&row), numbers(&daemon), "{row}\n{daemon}");
 }

@@ -5,12 +5,11 @@
 
 mod common;
 
-use std::os::unix::net::UnixDatagram;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use common::{Killed, SONICD, private_ipc, temp_dir};
+use common::{Killed, SONICD, notify_socket, private_ipc, robot_config, temp_dir};
 use sonicd::config::Config;
 
 const UNIT: &str = include_str!("../../config/sonicd.service");
@@ -209,23 +208,10 @@ fn systemd_analyze_verify_finds_nothing_wrong() {
 fn sonicd_pings_the_watchdog_well_within_watchdog_sec() {
     let watchdog = time_span(value(UNIT, "WatchdogSec").unwrap());
     let dir = temp_dir("watchdog");
-    let socket_path = dir.join("notify.sock");
-    let _ = std::fs::remove_file(&socket_path);
-    let socket = UnixDatagram::bind(&socket_path).unwrap();
-    socket
-        .set_read_timeout(Some(Duration::from_millis(100)))
-        .unwrap();
+    let (socket_path, socket) = notify_socket(&dir, Duration::from_millis(100));
     // The devices are absent: the drivers keep trying in the background, the supervisor holds the
     // robot, and the daemon must stay up and keep pinging.
-    let config = dir.join("sonicd.toml");
-    std::fs::write(
-        &config,
-        format!(
-            "[devices]\nlidar = \"{0}/no-lidar\"\nmotor = \"{0}/no-board\"\n[recorder]\nenabled = false\n",
-            dir.display()
-        ),
-    )
-    .unwrap();
+    let config = robot_config(&dir);
     let ipc = private_ipc("watchdog");
     let _daemon = Killed(vec![
         Command::new(SONICD)

@@ -36,24 +36,35 @@ fn err<E: Debug>(service: &'static str, action: &'static str) -> impl FnOnce(E) 
     }
 }
 
-/// An iceoryx2 node named `name`, configured from `config` when given (otherwise iceoryx2 looks for
-/// `./config/iceoryx2.toml`, then the user's and the system's files, then uses its defaults).
+/// The shipped iceoryx2 config (`config/iceoryx2.toml`): what a node uses when no file is given.
+pub const EMBEDDED_CONFIG: &str = include_str!("../../config/iceoryx2.toml");
+
+/// An iceoryx2 node named `name`, configured from the file `config` when given, otherwise from
+/// [`EMBEDDED_CONFIG`] (not iceoryx2's own search, which depends on the working directory and
+/// would let two processes started in different places miss each other).
 pub fn node(name: &str, config: Option<&std::path::Path>) -> Result<Node<Svc>, IpcError> {
     const WHAT: &str = "node";
     let node_name: NodeName = name.try_into().map_err(err(WHAT, "naming the node"))?;
-    let mut builder = NodeBuilder::new().name(&node_name);
-    let loaded;
-    if let Some(path) = config {
-        let text = path.to_string_lossy();
-        let file = FilePath::new(text.as_bytes()).map_err(err(WHAT, "parsing the config path"))?;
-        loaded = Config::from_file(&file).map_err(|e| IpcError {
+    let loaded = match config {
+        Some(path) => {
+            let text = path.to_string_lossy();
+            let file =
+                FilePath::new(text.as_bytes()).map_err(err(WHAT, "parsing the config path"))?;
+            Config::from_file(&file).map_err(|e| IpcError {
+                service: WHAT,
+                action: "loading the iceoryx2 config",
+                detail: format!("{}: {e:?}", path.display()),
+            })?
+        }
+        None => toml::from_str(EMBEDDED_CONFIG).map_err(|e| IpcError {
             service: WHAT,
-            action: "loading the iceoryx2 config",
-            detail: format!("{}: {e:?}", path.display()),
-        })?;
-        builder = builder.config(&loaded);
-    }
-    builder
+            action: "loading the embedded iceoryx2 config",
+            detail: e.to_string(),
+        })?,
+    };
+    NodeBuilder::new()
+        .name(&node_name)
+        .config(&loaded)
         .create::<Svc>()
         .map_err(err(WHAT, "creating the node"))
 }

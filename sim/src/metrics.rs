@@ -193,18 +193,18 @@ impl Summary {
 pub const TABLE_HEADER: &str = "| policy | scenario | SR (%) | CR (%) | TR (%) | NT (s) | PL (m) | ITR (%) | SD (m) |\n\
                                 |---|---|---|---|---|---|---|---|---|";
 
-/// A markdown table row: mean +- standard deviation over the test seeds.
-pub fn table_row(policy: &str, scenario: &str, mean: &Summary, std: &Summary) -> String {
+/// A markdown table row: mean +- standard deviation over the test seeds, or the mean alone when
+/// there is no spread to give (`std` None: a single seed).
+pub fn table_row(policy: &str, scenario: &str, mean: &Summary, std: Option<&Summary>) -> String {
     let cells: Vec<String> = mean
         .fields()
         .iter()
-        .zip(std.fields())
         .enumerate()
-        .map(|(i, (m, s))| {
-            if i == 6 {
-                format!("{m:.3} ± {s:.3}")
-            } else {
-                format!("{m:.2} ± {s:.2}")
+        .map(|(i, m)| {
+            let digits = if i == 6 { 3 } else { 2 };
+            match std {
+                Some(s) => format!("{m:.digits$} ± {:.digits$}", s.fields()[i]),
+                None => format!("{m:.digits$}"),
             }
         })
         .collect();

@@ -1,7 +1,8 @@
 //! `sonicctl`: the operator's command line for a running sonicd. Commands are sent on
 //! `sonic/command` and each waits until the daemon shows it took effect (the decision node's mode
 //! and goal, or the supervisor's estop fault), so a command to a daemon that is not running fails
-//! instead of vanishing.
+//! instead of vanishing. A goal outside the workspace, a teleop faster than the speed limit or a
+//! value that is not a number is refused before anything is sent (exit status 2).
 
 use std::path::PathBuf;
 use std::process::ExitCode;
@@ -10,14 +11,22 @@ use std::time::{Duration, Instant};
 use clap::{Parser, Subcommand};
 use sonic_ipc::services::{COMMAND, DECISION, HEALTH};
 use sonic_ipc::{self as ipc, Command, CommandKind, Fault, Mode, NodeId};
+use sonicd::cli::{self, BAD_INPUT};
+use sonicd::config::{Config, ConfigError};
 
-/// Control a running sonicd.
+/// sonicctl: the operator's command line for a running sonicd (status, goal, mode, teleop,
+/// estop, reset). Each command waits until the daemon shows it took effect.
 #[derive(Parser, Debug)]
-#[command(version, about)]
+#[command(version)]
 struct Args {
-    /// iceoryx2 configuration file (as given to sonicd).
+    /// iceoryx2 configuration file (default: the one sonicd finds, /etc/sonicd/iceoryx2.toml
+    /// when installed, else the embedded config/iceoryx2.toml).
     #[arg(long, global = true)]
     ipc_config: Option<PathBuf>,
+    /// The daemon's configuration, for its workspace and speed limit (default:
+    /// /etc/sonicd/sonicd.toml when installed, else the embedded defaults).
+    #[arg(long, global = true)]
+    config: Option<PathBuf>,
     /// How long to wait for the daemon to react.
     #[arg(long, global = true, default_value_t = 3.0)]
     timeout_s: f64,
@@ -61,20 +70,54 @@ enum Cmd {
 fn main() -> ExitCode {
     // iceoryx2 logs to stdout on its own; keep it to errors unless IOX2_LOG_LEVEL says otherwise.
     iceoryx2::prelude::set_log_level_from_env_or(iceoryx2::prelude::LogLevel::Error);
-    let args = Args::parse();
+    let args: Args = cli::parse("sonicctl");
     match run(&args) {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {
             eprintln!("sonicctl: {e:#}");
-            ExitCode::FAILURE
+            if e.downcast_ref::<ConfigError>().is_some() || e.downcast_ref::<Refused>().is_some() {
+                ExitCode::from(BAD_INPUT)
+            } else {
+                ExitCode::FAILURE
+            }
         }
     }
 }
 
+/// A command refused before anything was sent.
+#[derive(Debug, thiserror::Error)]
+#[error("{0}")]
+struct Refused(String);
+
+/// Refuses what the daemon must not be sent: a goal that is not a finite point inside
+/// `modes.workspace_radius_m` of the world origin, a teleop velocity that is not finite or is
+/// faster than `robot.max_speed_mps`.
+fn check(cmd: &Cmd, cfg: &Config) -> Result<(), Refused> {
+    let (radius, speed) = (cfg.modes.workspace_radius_m, cfg.robot.max_speed_mps);
+    match *cmd {
+        Cmd::Goal { x, y } if !(x.is_finite() && y.is_finite()) => Err(Refused(format!(
+            "goal ({x}, {y}): expected a finite point (metres, world frame)"
+        ))),
+        Cmd::Goal { x, y } if f64::from(x.hypot(y)) > radius => Err(Refused(format!(
+            "goal ({x}, {y}): outside the workspace, modes.workspace_radius_m = {radius} m \
+             around the origin"
+        ))),
+        Cmd::Teleop { vx, vy } if !(f64::from(vx.hypot(vy)) <= speed) => Err(Refused(format!(
+            "teleop ({vx}, {vy}) m/s: faster than robot.max_speed_mps = {speed} m/s"
+        ))),
+        _ => Ok(()),
+    }
+}
+
 fn run(args: &Args) -> anyhow::Result<()> {
+    let cfg = match cli::installed_config(args.config.as_deref()) {
+        Some(path) => Config::load(&path)?,
+        None => Config::embedded()?,
+    };
+    check(&args.command, &cfg)?;
     let node = ipc::node(
         &format!("sonicctl-{}", std::process::id()),
-        args.ipc_config.as_deref(),
+        cli::ipc_config(args.ipc_config.as_deref()).as_deref(),
     )?;
     let timeout = Duration::from_secs_f64(args.timeout_s);
     let (decisions, health) = (DECISION.inbox(&node)?, HEALTH.inbox(&node)?);
@@ -91,18 +134,22 @@ fn run(args: &Args) -> anyhow::Result<()> {
         commands.publish(&cmd)?;
         Ok(())
     };
-    let until = |what: &str,
-                 mut done: Box<dyn FnMut() -> anyhow::Result<bool> + '_>|
+    let wait = |what: &str,
+                mut done: Box<dyn FnMut() -> anyhow::Result<bool> + '_>|
      -> anyhow::Result<()> {
         let deadline = Instant::now() + timeout;
         while Instant::now() < deadline {
             if done()? {
-                println!("ok: {what}");
                 return Ok(());
             }
             std::thread::sleep(Duration::from_millis(10));
         }
         anyhow::bail!("no sign of {what} within {timeout:?}: is sonicd running?")
+    };
+    let until = |what: &str, done| -> anyhow::Result<()> {
+        wait(what, done)?;
+        println!("ok: {what}");
+        Ok(())
     };
     let decision_shows = |mode: Mode, goal: Option<[f32; 2]>| {
         move || -> anyhow::Result<bool> {
@@ -147,8 +194,30 @@ fn run(args: &Args) -> anyhow::Result<()> {
             )
         }
         Cmd::Teleop { vx, vy } => {
+            // The decision node follows teleop only in manual mode: say so rather than send it
+            // into a daemon that drops it.
+            let mut mode = None;
+            wait(
+                "a decision",
+                Box::new(|| {
+                    mode = decisions.latest()?.map(|d| d.mode);
+                    Ok(mode.is_some())
+                }),
+            )?;
+            let mode = mode.and_then(Mode::from_u32);
+            if mode != Some(Mode::Manual) {
+                anyhow::bail!(
+                    "not sent: sonicd is in {} mode and follows teleop only in manual mode \
+                     (sonicctl mode manual)",
+                    mode.map_or("an unknown".to_owned(), |m| format!("{m:?}").to_lowercase())
+                );
+            }
             send(CommandKind::Teleop, [*vx, *vy])?;
-            println!("sent teleop ({vx}, {vy}) m/s");
+            println!(
+                "sent teleop ({vx}, {vy}) m/s to sonicd in manual mode: it drives so for \
+                 modes.manual_timeout_s = {} s, send it again to keep going",
+                cfg.modes.manual_timeout_s
+            );
             Ok(())
         }
         Cmd::Estop => {

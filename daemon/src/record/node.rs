@@ -29,6 +29,20 @@ pub struct RunInfo {
     /// FNV-1a 64 of the policy file (`policy.model`), when one is configured, so that replay
     /// can tell a model that changed since.
     pub model_fnv1a64: Option<u64>,
+    /// Under `--sim`, the episodes asked for.
+    pub sim_run: Option<SimRun>,
+}
+
+/// The episodes of a `--sim` run: episode `k` is drawn from seed `(test_seed + 1) * 2^32 + k`
+/// (`sonic_sim::eval::episode_seed`), as `sonic-eval` draws them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SimRun {
+    /// The scenario's name (`in-distribution`, `rushing`, `social-force`).
+    pub scenario: String,
+    /// The test seed.
+    pub test_seed: u32,
+    /// Episodes asked for (a stopped run has fewer).
+    pub episodes: u32,
 }
 
 /// FNV-1a, 64 bits (Fowler, Noll, Vo): a checksum that needs no dependency.
@@ -49,13 +63,15 @@ pub fn model_checksum(cfg: &Config) -> anyhow::Result<Option<u64>> {
 }
 
 impl RunInfo {
-    /// The run of `cfg` (reading the policy file for its checksum).
-    pub fn of(cfg: &Config, sim: bool) -> anyhow::Result<Self> {
+    /// The run of `cfg` (reading the policy file for its checksum), with the episodes of a
+    /// `--sim` run.
+    pub fn of(cfg: &Config, sim_run: Option<&SimRun>) -> anyhow::Result<Self> {
         Ok(Self {
             version: env!("CARGO_PKG_VERSION").to_owned(),
-            sim,
+            sim: sim_run.is_some(),
             config_toml: cfg.to_toml().context("writing the config as TOML")?,
             model_fnv1a64: model_checksum(cfg)?,
+            sim_run: sim_run.cloned(),
         })
     }
 
@@ -69,6 +85,11 @@ impl RunInfo {
         if let Some(h) = self.model_fnv1a64 {
             m.insert("model_fnv1a64".to_owned(), format!("{h:016x}"));
         }
+        if let Some(r) = &self.sim_run {
+            m.insert("scenario".to_owned(), r.scenario.clone());
+            m.insert("test_seed".to_owned(), r.test_seed.to_string());
+            m.insert("episodes".to_owned(), r.episodes.to_string());
+        }
         m
     }
 
@@ -80,6 +101,19 @@ impl RunInfo {
                 .with_context(|| format!("metadata `{RUN_METADATA}` has no `{key}`"))
         };
         let sim = get("sim")?;
+        let number = |key: &str| -> anyhow::Result<u32> {
+            let text = get(key)?;
+            text.parse()
+                .with_context(|| format!("metadata `{key}` = {text:?}: expected a count"))
+        };
+        let sim_run = match m.get("scenario") {
+            Some(scenario) => Some(SimRun {
+                scenario: scenario.clone(),
+                test_seed: number("test_seed")?,
+                episodes: number("episodes")?,
+            }),
+            None => None,
+        };
         Ok(Self {
             version: get("version")?.clone(),
             sim: sim
@@ -94,6 +128,7 @@ impl RunInfo {
                     })
                 })
                 .transpose()?,
+            sim_run,
         })
     }
 }
@@ -126,6 +161,19 @@ pub fn target(path: &Path, unix_s: u64) -> (PathBuf, String) {
         .find(|b| !Recorder::file_path(path, b, 0).exists())
         .unwrap_or(stamp);
     (path.to_path_buf(), base)
+}
+
+/// The first file a recording to `path` ([`target`]) started now writes.
+pub fn first_file(path: &Path) -> PathBuf {
+    let (dir, base) = target(path, unix_now_s());
+    Recorder::file_path(&dir, &base, 0)
+}
+
+/// Seconds since 1970 on the system clock (0 if it is set before then).
+pub fn unix_now_s() -> u64 {
+    std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_secs())
 }
 
 /// `unix_s` as `YYYYMMDD-HHMMSS` in UTC (the civil-from-days algorithm of H. Hinnant,
@@ -303,7 +351,12 @@ mod tests {
             "[robot]\nmax_speed_mps = 0.55\n[perception.dtaci]\nseed = 7\n",
         )
         .unwrap();
-        let info = RunInfo::of(&cfg, true).unwrap();
+        let run = SimRun {
+            scenario: "rushing".into(),
+            test_seed: 3,
+            episodes: 12,
+        };
+        let info = RunInfo::of(&cfg, Some(&run)).unwrap();
         let back = RunInfo::from_metadata(&info.to_metadata()).unwrap();
         assert_eq!(back, info);
         let mut m = info.to_metadata();

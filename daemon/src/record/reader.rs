@@ -25,14 +25,15 @@ pub enum ReadError {
         /// The cause.
         source: io::Error,
     },
-    /// The file is not a readable mcap (bad magic, a chunk whose CRC does not match, ...).
-    #[error("{}: {source}", path.display())]
+    /// The file is not a readable mcap (a chunk whose CRC does not match, ...).
+    #[error("{}: {}", path.display(), one_line(source))]
     Mcap {
         /// The file.
         path: PathBuf,
         /// The cause.
         source: McapError,
     },
+
     /// A raw channel whose schema is another layout than this build's.
     #[error(
         "{}: channel `{topic}` has schema `{found}`, this build reads `{expected}` \
@@ -65,6 +66,33 @@ pub enum ReadError {
     },
 }
 
+/// The mcap crate's message on one line: its parse errors draw a backtrace box over several.
+fn one_line(e: &McapError) -> String {
+    let text = e.to_string();
+    let words: Vec<&str> = text
+        .lines()
+        .map(|l| l.trim_matches(|c: char| !c.is_alphanumeric() && c != '`' && c != '(' && c != ')'))
+        .filter(|l| !l.is_empty() && !l.contains("Backtrace"))
+        .collect();
+    words.join("; ")
+}
+
+/// Longest record, and largest decompressed chunk, accepted: the mcap crate allocates what a
+/// record's length says, so an unchecked length of a damaged file could ask for exabytes. The
+/// recorder's chunks are about `chunk_bytes` (1 MiB).
+const MAX_RECORD_BYTES: usize = 256 << 20;
+
+/// What reading checks: each chunk's CRC before any of its messages is yielded (a torn chunk
+/// yields nothing rather than a few messages and then an error), every record's length, the CRC
+/// of the data section (damage outside the chunks) and of the summary.
+fn checked() -> LinearReaderOptions {
+    LinearReaderOptions::default()
+        .with_prevalidate_chunk_crcs(true)
+        .with_validate_data_section_crc(true)
+        .with_validate_summary_section_crc(true)
+        .with_record_length_limit(MAX_RECORD_BYTES)
+}
+
 /// The raw ipc messages of one log file, in log order (the order they were recorded in).
 ///
 /// A file cut off by SIGKILL (no footer, the last chunk incomplete) yields every message of its
@@ -86,12 +114,9 @@ fn messages(path: &Path) -> Result<MessageReader<BufReader<File>>, ReadError> {
         action: "opening",
         source,
     })?;
-    // Checking a chunk's CRC before yielding any of it means a torn chunk yields nothing rather
-    // than a few messages and then an error.
-    let options = LinearReaderOptions::default().with_prevalidate_chunk_crcs(true);
     Ok(MessageReader::new_with_options(
         BufReader::with_capacity(256 * 1024, file),
-        options,
+        checked(),
     ))
 }
 
@@ -194,8 +219,7 @@ pub fn read_metadata(
         action: "opening",
         source,
     })?;
-    let mut reader =
-        LinearReader::new_with_options(LinearReaderOptions::default().with_emit_chunks(true));
+    let mut reader = LinearReader::new_with_options(checked().with_emit_chunks(true));
     while let Some(event) = reader.next_event() {
         match event {
             Ok(LinearReadEvent::ReadRequest(need)) => {
@@ -261,7 +285,7 @@ pub enum RecoverError {
 
 /// Copies every message of `src` that survives (all of them, or those of the complete chunks of a
 /// file cut off by SIGKILL) into a complete, indexed mcap at `dst`, with the schemas and channels
-/// those messages use.
+/// those messages use and the run's metadata record (so that the copy replays).
 ///
 /// Foxglove and the mcap readers open an unfinished file too, but only by scanning all of it; the
 /// copy has its summary, so it opens at once and seeks.
@@ -290,6 +314,15 @@ pub fn recover(src: impl AsRef<Path>, dst: impl AsRef<Path>) -> Result<Recovered
         .compression_threads(0)
         .create(std::io::BufWriter::new(file))
         .map_err(write_err("starting the file"))?;
+    // The run description goes with the messages, so that the copy replays.
+    if let Some(metadata) = read_metadata(src, super::node::RUN_METADATA)? {
+        writer
+            .write_metadata(&mcap::records::Metadata {
+                name: super::node::RUN_METADATA.to_owned(),
+                metadata,
+            })
+            .map_err(write_err("writing the metadata"))?;
+    }
     let mut done = Recovered {
         messages: 0,
         truncated: false,

@@ -1,8 +1,10 @@
 //! Helpers shared by the end-to-end tests (each test binary uses a subset of them).
 #![allow(dead_code)]
 
+use std::os::unix::net::UnixDatagram;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::time::Duration;
 
 /// The binaries under test.
 pub const SONICD: &str = env!("CARGO_BIN_EXE_sonicd");
@@ -99,17 +101,52 @@ pub fn pipeline_processes(ipc: &Path) -> Killed {
 
 /// Runs `sonicctl` against the daemon on `ipc`: whether it succeeded, and what it printed.
 pub fn sonicctl(ipc: &Path, args: &[&str]) -> (bool, String) {
+    let ipc = ["--ipc-config", ipc.to_str().unwrap()];
+    let (code, out) = sonicctl_env(&[&ipc[..], args].concat(), &[]);
+    (code == Some(0), out)
+}
+
+/// Runs `sonicctl ARGS` with the environment variables `env`: its exit status, and what it
+/// printed.
+pub fn sonicctl_env(args: &[&str], env: &[(&str, &Path)]) -> (Option<i32>, String) {
     let out = Command::new(SONICCTL)
-        .args(["--ipc-config", ipc.to_str().unwrap()])
         .args(args)
+        .envs(env.iter().copied())
         .output()
         .unwrap();
     (
-        out.status.success(),
+        out.status.code(),
         format!(
             "{}{}",
             String::from_utf8_lossy(&out.stdout),
             String::from_utf8_lossy(&out.stderr)
         ),
     )
+}
+
+/// A hardware-mode config in `dir` for a daemon with absent devices (the drivers keep trying in
+/// the background and the supervisor holds the robot), no realtime settings and no recording
+/// unless asked.
+pub fn robot_config(dir: &Path) -> PathBuf {
+    let path = dir.join("sonicd.toml");
+    std::fs::write(
+        &path,
+        format!(
+            "[devices]\nlidar = \"{0}/no-lidar\"\nmotor = \"{0}/no-board\"\n\
+             [recorder]\nenabled = false\n[realtime]\nfifo_priority = 0\nlock_memory = false\n",
+            dir.display()
+        ),
+    )
+    .unwrap();
+    path
+}
+
+/// A socket in `dir` to give a daemon as `NOTIFY_SOCKET`, as systemd does, and its path; reads
+/// time out after `timeout`.
+pub fn notify_socket(dir: &Path, timeout: Duration) -> (PathBuf, UnixDatagram) {
+    let path = dir.join("notify.sock");
+    let _ = std::fs::remove_file(&path);
+    let socket = UnixDatagram::bind(&path).unwrap();
+    socket.set_read_timeout(Some(timeout)).unwrap();
+    (path, socket)
 }

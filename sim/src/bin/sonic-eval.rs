@@ -175,7 +175,12 @@ fn run(args: &Args) -> anyhow::Result<()> {
     println!("{TABLE_HEADER}");
     println!(
         "{}",
-        table_row(&eval.policy, &scenario, &eval.mean, &eval.std)
+        table_row(
+            &eval.policy,
+            &scenario,
+            &eval.mean,
+            (args.seeds > 1).then_some(&eval.std)
+        )
     );
     let steps: u64 = eval.episodes.iter().map(|e| u64::from(e.steps)).sum();
     println!(
