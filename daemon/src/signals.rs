@@ -2,7 +2,8 @@
 //! caught, so the SIGCONT that `timeout` and `systemctl stop` send right after SIGTERM could erase
 //! the stop. Instead SIGINT and SIGTERM are blocked in every thread and taken by one thread of
 //! ours with sigwait(2): the first sets the stop flag every node watches, and nothing can take it
-//! back; a second one ends the process at once (an operator's second Ctrl-C).
+//! back. Later ones change nothing: `timeout` sends its SIGTERM twice (to the daemon and to its
+//! process group), and the clean finish must not be cut short by the second.
 
 use std::io;
 use std::sync::Arc;
@@ -38,13 +39,11 @@ pub fn take_termination_signals(stop: Arc<AtomicBool>) -> io::Result<()> {
                 }
                 if CAUGHT
                     .compare_exchange(0, sig, Ordering::SeqCst, Ordering::SeqCst)
-                    .is_err()
+                    .is_ok()
                 {
-                    tracing::warn!(signal = name(sig), "second stop signal: exiting now");
-                    std::process::exit(128 + sig);
+                    tracing::info!(signal = name(sig), "stopping");
+                    stop.store(true, Ordering::SeqCst);
                 }
-                tracing::info!(signal = name(sig), "stopping");
-                stop.store(true, Ordering::SeqCst);
             }
         })?;
     Ok(())
