@@ -201,7 +201,7 @@ impl LatencyWindow {
 }
 
 /// Once a second: the node's latency report, which doubles as its heartbeat, stamped as
-/// [`Ctx::health_ns`] says.
+/// [`Ctx::run_now_ns`] says.
 fn heartbeat(
     ctx: &Ctx,
     health: &ipc::Outbox<Health>,

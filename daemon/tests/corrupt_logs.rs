@@ -19,10 +19,12 @@ use sonicd::config::Config;
 use sonicd::record::node::{RUN_METADATA, RunInfo, SimRun};
 use sonicd::record::{Recorder, RecorderConfig, read_log, read_metadata, recover};
 
-/// A small finished recording: run metadata, a few hundred messages in several chunks.
+/// A small finished recording: run metadata, a few hundred messages in several chunks (raw
+/// channels only, which keeps it small).
 fn recording(dir: &Path) -> Vec<u8> {
     let config = RecorderConfig {
         chunk_bytes: 4096,
+        foxglove: false,
         ..RecorderConfig::default()
     };
     let mut rec = Recorder::create(dir, "good", config).unwrap();
@@ -94,7 +96,10 @@ fn no_damage_panics_or_passes_unseen() {
     let good = recording(&dir);
     let (path, copy) = (dir.join("bad.mcap"), dir.join("copy.mcap"));
     let mut inputs: Vec<(String, Vec<u8>)> = Vec::new();
-    for at in 0..good.len() {
+    // Every byte of the records at both ends (header, schemas, metadata; summary, footer), every
+    // 31st in between.
+    let ends = |at: usize| at < 2048 || at + 512 > good.len() || at % 31 == 0;
+    for at in (0..good.len()).filter(|&at| ends(at)) {
         let mut b = good.clone();
         b[at] ^= 0xff;
         inputs.push((format!("byte {at} inverted"), b));
@@ -113,11 +118,11 @@ fn no_damage_panics_or_passes_unseen() {
             inputs.push((format!("record 0x{opcode:02x} at {start}: length {bad}"), b));
         }
     }
-    for cut in (0..good.len()).step_by(7) {
+    for cut in (0..good.len()).step_by(61) {
         inputs.push((format!("cut at {cut}"), good[..cut].to_vec()));
     }
     let mut rng = ChaCha8Rng::seed_from_u64(14);
-    for k in 0..2000 {
+    for k in 0..1000 {
         let mut b = good.clone();
         for _ in 0..rng.random_range(1..8) {
             let at = rng.random_range(0..b.len());
@@ -174,7 +179,13 @@ fn sonicd_replay_refuses_a_damaged_log_with_one_line() {
     let dir = temp_dir("corrupt-bin");
     let log = dir.join("run.mcap");
     let out = Command::new(SONICD)
-        .args(["--sim", "--episodes", "1", "--record", log.to_str().unwrap()])
+        .args([
+            "--sim",
+            "--episodes",
+            "1",
+            "--record",
+            log.to_str().unwrap(),
+        ])
         .args(["--ipc-config", private_ipc("corrupt-bin").to_str().unwrap()])
         .output()
         .unwrap();

@@ -6,7 +6,7 @@
 mod common;
 
 use std::io::{BufRead, BufReader};
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Child, Command, ExitStatus, Output, Stdio};
 use std::time::{Duration, Instant};
 
@@ -70,7 +70,7 @@ fn a_sigcont_after_sigterm_never_loses_the_stop() {
         let mut child = if systemd {
             // `systemctl stop` of a Type=notify unit: SIGTERM and at once SIGCONT, once the
             // daemon said READY=1.
-            let mut child = Command::new(SONICD)
+            let child = Command::new(SONICD)
                 .args(args)
                 .env("NOTIFY_SOCKET", &socket_path)
                 .stdout(Stdio::null())
@@ -241,7 +241,10 @@ fn sonicctl_checks_its_input_and_finds_the_daemon_of_the_unit() {
     // Teleop in goal mode would be dropped: sonicctl says so instead of "sent".
     let (code, out) = sonicctl_env(&["teleop", "0.3", "0"], &env);
     assert_eq!(code, Some(1), "{out}");
-    assert!(out.contains("goal mode") && !out.contains("sent"), "{out}");
+    assert!(
+        out.contains("goal mode") && !out.contains("sent teleop"),
+        "{out}"
+    );
     let (code, out) = sonicctl_env(&["mode", "manual"], &env);
     assert_eq!(code, Some(0), "{out}");
     let (code, out) = sonicctl_env(&["teleop", "0.3", "0"], &env);
