@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 use sonic_models::actuation::ActuatorConfig;
 use sonic_models::pipeline::PerceptionConfig;
+use sonic_sim::config::check_range;
 
 /// The shipped configuration, which is also the set of defaults.
 pub const DEFAULT_TOML: &str = include_str!("../../config/sonicd.toml");
@@ -197,15 +198,13 @@ fn parse(origin: &str, text: &str) -> Result<toml::Table, ConfigError> {
 /// overrides a recorded config).
 pub use sonic_sim::config::merge;
 
-fn range(field: &str, value: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
-    if value.is_finite() && (lo..=hi).contains(&value) {
-        Ok(())
-    } else {
-        Err(ConfigError::Range {
-            field: field.into(),
-            value: value.to_string(),
-            expected: format!("[{lo}, {hi}]"),
-        })
+impl From<sonic_sim::ConfigError> for ConfigError {
+    fn from(e: sonic_sim::ConfigError) -> Self {
+        Self::Range {
+            field: e.field,
+            value: e.value,
+            expected: e.expected,
+        }
     }
 }
 
@@ -249,36 +248,36 @@ impl Config {
     /// Checks every value's range.
     pub fn validate(&self) -> Result<(), ConfigError> {
         let r = &self.robot;
-        range("robot.radius_m", r.radius_m, 0.05, 2.0)?;
-        range("robot.max_speed_mps", r.max_speed_mps, 0.0, 3.0)?;
-        range("robot.max_accel_mps2", r.max_accel_mps2, 0.01, 20.0)?;
-        range("robot.stop_within_s", r.stop_within_s, 0.01, 2.0)?;
-        range("robot.person_margin_m", r.person_margin_m, 0.0, 2.0)?;
+        check_range("robot.radius_m", r.radius_m, 0.05, 2.0)?;
+        check_range("robot.max_speed_mps", r.max_speed_mps, 0.0, 3.0)?;
+        check_range("robot.max_accel_mps2", r.max_accel_mps2, 0.01, 20.0)?;
+        check_range("robot.stop_within_s", r.stop_within_s, 0.01, 2.0)?;
+        check_range("robot.person_margin_m", r.person_margin_m, 0.0, 2.0)?;
         let b = &self.base;
-        range("base.wheel_radius_m", b.wheel_radius_m, 0.005, 0.5)?;
-        range("base.half_wheelbase_m", b.half_wheelbase_m, 0.01, 2.0)?;
-        range("base.half_track_m", b.half_track_m, 0.01, 2.0)?;
-        range("base.max_wheel_radps", b.max_wheel_radps, 0.1, 500.0)?;
+        check_range("base.wheel_radius_m", b.wheel_radius_m, 0.005, 0.5)?;
+        check_range("base.half_wheelbase_m", b.half_wheelbase_m, 0.01, 2.0)?;
+        check_range("base.half_track_m", b.half_track_m, 0.01, 2.0)?;
+        check_range("base.max_wheel_radps", b.max_wheel_radps, 0.1, 500.0)?;
         let q = &self.rates;
-        range("rates.actuation_hz", q.actuation_hz, 1.0, 1000.0)?;
-        range("rates.decision_dt_s", q.decision_dt_s, 0.01, 2.0)?;
-        range("rates.scan_hz", q.scan_hz, 1.0, 50.0)?;
+        check_range("rates.actuation_hz", q.actuation_hz, 1.0, 1000.0)?;
+        check_range("rates.decision_dt_s", q.decision_dt_s, 0.01, 2.0)?;
+        check_range("rates.scan_hz", q.scan_hz, 1.0, 50.0)?;
         // A stop needs a period to be seen, one to reach the board and one of margin (see
         // `actuator`).
-        range(
+        check_range(
             "robot.stop_within_s",
             r.stop_within_s,
             3.0 * self.actuation_period_s(),
             2.0,
         )?;
         let p = &self.policy;
-        range(
+        check_range(
             "policy.orca_person_radius_m",
             p.orca_person_radius_m,
             0.0,
             2.0,
         )?;
-        range(
+        check_range(
             "policy.orca_predicted_steps",
             f64::from(p.orca_predicted_steps),
             0.0,
@@ -286,43 +285,43 @@ impl Config {
         )?;
         let m = &self.modes;
         crate::mode::initial_mode(&m.initial)?;
-        range("modes.long_range_ahead_m", m.long_range_ahead_m, 0.5, 50.0)?;
-        range("modes.manual_timeout_s", m.manual_timeout_s, 0.01, 10.0)?;
+        check_range("modes.long_range_ahead_m", m.long_range_ahead_m, 0.5, 50.0)?;
+        check_range("modes.manual_timeout_s", m.manual_timeout_s, 0.01, 10.0)?;
         let s = &self.supervisor;
-        range(
+        check_range(
             "supervisor.stale_scan_periods",
             s.stale_scan_periods,
             1.0,
             100.0,
         )?;
-        range(
+        check_range(
             "supervisor.stale_predictions_s",
             s.stale_predictions_s,
             0.01,
             10.0,
         )?;
-        range(
+        check_range(
             "supervisor.stale_decision_s",
             s.stale_decision_s,
             0.01,
             10.0,
         )?;
-        range("supervisor.motor_timeout_s", s.motor_timeout_s, 0.01, 10.0)?;
-        range("supervisor.dead_node_s", s.dead_node_s, 0.05, 60.0)?;
-        range(
+        check_range("supervisor.motor_timeout_s", s.motor_timeout_s, 0.01, 10.0)?;
+        check_range("supervisor.dead_node_s", s.dead_node_s, 0.05, 60.0)?;
+        check_range(
             "recorder.max_file_mb",
             self.recorder.max_file_mb as f64,
             1.0,
             1e6,
         )?;
-        range(
+        check_range(
             "realtime.fifo_priority",
             f64::from(self.realtime.fifo_priority),
             0.0,
             99.0,
         )?;
         for &cpu in &self.realtime.cpus {
-            range(
+            check_range(
                 "realtime.cpus",
                 f64::from(cpu),
                 0.0,

@@ -25,6 +25,20 @@ pub fn secs(ns: u64) -> f64 {
     ns as f64 * 1e-9
 }
 
+/// Writes `scan` into the `sonic/scan` message `out` under `header` (points beyond the message's
+/// capacity are left out).
+pub fn scan_message(header: ipc::Header, scan: &Scan, out: &mut ipc::Scan) {
+    out.header = header;
+    out.count = scan.points.len().min(ipc::MAX_SCAN_POINTS) as u32;
+    for (d, p) in out.points.iter_mut().zip(&scan.points) {
+        *d = ipc::ScanPoint {
+            angle_rad: p.angle_rad,
+            range_m: p.range_m,
+            quality: u32::from(p.quality),
+        };
+    }
+}
+
 fn v2(a: [f32; 2]) -> Vector2<f64> {
     Vector2::new(f64::from(a[0]), f64::from(a[1]))
 }

@@ -565,15 +565,7 @@ pub fn lidar(ctx: &Ctx, mut feed: Option<&mut dyn LidarFeed>) -> anyhow::Result<
                 let Some(header) = header else {
                     continue;
                 };
-                msg.header = header;
-                msg.count = scan.points.len().min(ipc::MAX_SCAN_POINTS) as u32;
-                for (d, p) in msg.points.iter_mut().zip(&scan.points) {
-                    *d = ipc::ScanPoint {
-                        angle_rad: p.angle_rad,
-                        range_m: p.range_m,
-                        quality: u32::from(p.quality),
-                    };
-                }
+                crate::nodes::scan_message(header, &scan, &mut msg);
                 out.publish(&msg)?;
                 lat.record(start);
             }

@@ -5,7 +5,9 @@
 //! integrates with Mecanum forward kinematics), and finally steps the humans with the motion the
 //! base really made. Each wait is on the node's own output, so the run is deterministic and as
 //! fast as the nodes are. When recording, it also waits each control period for the recorder to
-//! have written the period (`sonic/recorded`), so the log misses nothing.
+//! have written the period (`sonic/recorded`), so the log misses nothing. The world, its scans
+//! and its motion are [`crate::stack::SimWorld`]'s, which [`crate::stack::step`] also steps with
+//! the node cores in one thread: this module adds only the topics and the waits.
 //!
 //! The devices can be put back on the byte path ([`Devices`]):
 //! - `--lidar emulated`: each step's scan is streamed by the RPLIDAR emulator over a real pty as
@@ -13,9 +15,11 @@
 //!   The world waits meanwhile, the device does not: revolutions it makes while no step is due
 //!   carry no returns and the lidar node drops them (it learns from the emulator which revolution
 //!   shows which step). Still lockstep and deterministic; the scans differ from the direct path
-//!   by what the wire does to them (millimetre ranges, 1/64 degree angles, quality at most 63,
-//!   the clockwise sweep). The device turns at about 50 revolutions per second, so a step takes
-//!   one to two revolutions of wall time.
+//!   by what the wire does to them (quarter-millimetre ranges, 1/64 degree angles, quality at most
+//!   63, the clockwise sweep), which the detector reads as it reads the direct ones (every scan at
+//!   that resolution, in bearing order): the metrics are those of the direct path. The device
+//!   turns at about 50 revolutions per second, so a step takes one to two revolutions of wall
+//!   time.
 //! - `--base pty`: the actuation node drives the real motor driver over a pty to the simulated
 //!   ROSMASTER board, and the world's robot moves as that board's wheels did. The driver sends at
 //!   its own control rate and the board integrates in wall time, so this path runs at wall-clock
@@ -28,22 +32,18 @@ use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use nalgebra::Vector2;
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
 use sonic_drivers::rosmaster::{MecanumGeometry, SimBase, SimBaseConfig};
 use sonic_drivers::rplidar::driver::{LidarConfig as DriverConfig, ScanMeta, ScanMode};
 use sonic_drivers::rplidar::{Emulator, EmulatorConfig};
 use sonic_ipc::services::*;
 use sonic_ipc::{self as ipc, Inbox, NodeId, Svc};
-use sonic_models::actuation::forward_kinematics;
-use sonic_sim::eval::episode_seed;
-use sonic_sim::lidar::{LaserPose, Lidar, LidarConfig};
-use sonic_sim::metrics::{EpisodeMetrics, EpisodeRecorder};
-use sonic_sim::world::{MAX_HUMANS, World, WorldConfig};
+use sonic_sim::lidar::LidarConfig;
+use sonic_sim::metrics::EpisodeMetrics;
+use sonic_sim::world::WorldConfig;
 
 use crate::config::Config;
-use crate::nodes::secs;
 use crate::runtime::{Ctx, LidarFeed};
+use crate::stack::SimWorld;
 
 /// How long the simulator waits for a node before it gives up.
 const NODE_TIMEOUT: Duration = Duration::from_secs(10);
@@ -395,117 +395,56 @@ pub fn run(
     let recorder = recorded.as_ref().map(|_| NodeId::Recorder);
     wait_for_nodes(&health, &[&PIPELINE[..], recorder.as_slice()].concat())?;
 
-    let mut world = World::new(&opts.world)?;
-    let lidar = Lidar::new(&opts.lidar)?;
-    let actuator = ctx.cfg.actuator();
-    let dt = opts.world.dt_s;
-    let ticks_per_step = (dt * ctx.cfg.rates.actuation_hz).round().max(1.0) as u32;
-    let tick_ns = (dt * 1e9) as u64 / u64::from(ticks_per_step);
-    let mut now_ns = 0u64;
-    let mut seq = 0u64;
-    let mut scan = Box::<ipc::Scan>::default();
-    let mut sim_scan = sonic_models::Scan::default();
-    let mut shapes = heapless::Vec::<_, MAX_HUMANS>::new();
+    let mut sim = SimWorld::new(&opts.world, &opts.lidar, &ctx.cfg, opts.seed)?;
     let mut results = Vec::with_capacity(opts.episodes as usize);
     let wall_start = Instant::now();
     // The board moves in wall time: its runs keep the wall-clock rate.
     let realtime = opts.realtime || devices.base.is_some();
 
-    for k in 0..opts.episodes {
-        let seed = episode_seed(opts.seed, k);
-        world.reset(seed);
-        let mut noise = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_1da5);
-        let epoch = k + 1;
-        let header = |seq: u64, stamp_ns: u64| ipc::Header {
-            seq,
-            stamp_ns,
-            source_stamp_ns: stamp_ns,
-            epoch,
-            reserved: 0,
-        };
-        let goal = world.robot().goal;
-        seq += 1;
-        cmd_out.publish(&ipc::Command {
-            header: header(seq, now_ns),
-            kind: ipc::CommandKind::Goal as u32,
-            xy: [goal.x as f32, goal.y as f32],
-        })?;
-        let mut recorder = EpisodeRecorder::default();
-        let mut vel = Vector2::zeros();
+    for _ in 0..opts.episodes {
+        cmd_out.publish(&sim.start_episode())?;
         // What the board did between episodes is not the new episode's motion.
         let mut board = devices.base.as_ref().map(BaseWatch::new);
         loop {
-            let start = world.robot().pos;
-            let mut pos = start;
-            let odom = |seq, stamp_ns, pos: Vector2<f64>, vel: Vector2<f64>| ipc::Odometry {
-                header: header(seq, stamp_ns),
-                pos_m: [pos.x as f32, pos.y as f32],
-                vel_mps: [vel.x as f32, vel.y as f32],
-                ..Default::default()
-            };
-            seq += 1;
-            odom_out.publish(&odom(seq, now_ns, pos, vel))?;
-            world.person_shapes(&mut shapes);
-            lidar.scan(
-                &LaserPose { pos, yaw_rad: 0.0 },
-                &shapes,
-                &mut noise,
-                secs(now_ns),
-                &mut sim_scan,
-            );
-            match &scan_out {
+            odom_out.publish(&sim.odom())?;
+            let scan_header = match &scan_out {
                 ScanOut::Topic(out) => {
-                    scan.header = header(seq, now_ns);
-                    scan.count = sim_scan.points.len() as u32;
-                    for (d, p) in scan.points.iter_mut().zip(&sim_scan.points) {
-                        *d = ipc::ScanPoint {
-                            angle_rad: p.angle_rad,
-                            range_m: p.range_m,
-                            quality: u32::from(p.quality),
-                        };
-                    }
-                    out.publish(&scan)?;
+                    let scan = sim.scan();
+                    out.publish(scan)?;
+                    scan.header
                 }
-                ScanOut::Emulator(emulated) => emulated.post(header(seq, now_ns), &sim_scan),
-            }
-            let scan_ns = now_ns;
+                ScanOut::Emulator(emulated) => {
+                    let (header, scan) = sim.laser_scan();
+                    emulated.post(header, scan);
+                    header
+                }
+            };
             wait_for(ctx, &decisions, "decision", |d| {
-                d.header.source_stamp_ns == scan_ns && d.header.epoch == epoch
+                d.header.source_stamp_ns == scan_header.stamp_ns
+                    && d.header.epoch == scan_header.epoch
             })?;
-            for j in 0..ticks_per_step {
+            for j in 0..sim.ticks_per_step() {
                 if j > 0 {
-                    seq += 1;
-                    odom_out.publish(&odom(seq, now_ns, pos, vel))?;
+                    odom_out.publish(&sim.odom())?;
                 }
-                seq += 1;
-                clock_out.publish(&header(seq, now_ns))?;
-                let tick = now_ns;
+                clock_out.publish(&sim.clock())?;
+                let tick = sim.now_ns();
                 let cmd = wait_for(ctx, &wheels, "wheel command", |w| w.header.stamp_ns == tick)?;
                 if let Some(r) = &recorded {
                     wait_for(ctx, r, "the recorder", |h| h.stamp_ns >= tick)?;
                 }
-                now_ns += tick_ns;
+                match &mut board {
+                    Some(b) => sim.advance(b.moved() / sim.tick_s()),
+                    None => sim.drive(&cmd),
+                }
                 if realtime {
-                    let due = Duration::from_nanos(now_ns);
+                    let due = Duration::from_nanos(sim.now_ns());
                     if let Some(wait) = due.checked_sub(wall_start.elapsed()) {
                         std::thread::sleep(wait);
                     }
                 }
-                let tick_s = tick_ns as f64 * 1e-9;
-                vel = match &mut board {
-                    Some(b) => b.moved() / tick_s,
-                    None => {
-                        let twist = forward_kinematics(&actuator, &cmd.wheels_rad_s.map(f64::from));
-                        // The base's yaw stays 0 (no rotation is ever commanded): base frame =
-                        // world frame.
-                        Vector2::new(twist.vx_mps, twist.vy_mps)
-                    }
-                };
-                pos += vel * tick_s;
             }
-            let out = world.step((pos - start) / dt);
-            let moved = (world.robot().pos - start).norm();
-            if let Some(done) = recorder.record(seed, out.event, out.event_time_s, moved) {
+            if let Some(done) = sim.finish_step() {
                 on_episode(&done);
                 results.push(done);
                 break;
@@ -518,8 +457,10 @@ pub fn run(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use rand::SeedableRng;
+    use rand_chacha::ChaCha8Rng;
     use sonic_drivers::rplidar::LidarDriver;
-    use sonic_sim::lidar::PersonShape;
+    use sonic_sim::lidar::{LaserPose, Lidar, PersonShape};
 
     fn person(x: f64, y: f64) -> PersonShape {
         PersonShape {
@@ -577,7 +518,7 @@ mod tests {
             emulated.post(header, &sent);
             let (got_header, got) = next_step(&mut driver, &mut emulated);
             assert_eq!(got_header, header);
-            // One sample per beam, on the beam's bearing, the range to the millimetre.
+            // One sample per beam, on the beam's bearing, the range to the quarter millimetre.
             assert_eq!(got.points.len(), sent.points.len());
             let returns = sent
                 .points
@@ -596,7 +537,7 @@ mod tests {
                         < 1e-3
                 );
                 if s.range_m.is_finite() && s.range_m > 0.0 {
-                    assert!((p.range_m - s.range_m).abs() <= 0.0006, "{p:?} vs {s:?}");
+                    assert!((p.range_m - s.range_m).abs() <= 0.00013, "{p:?} vs {s:?}");
                     assert_eq!(p.quality, s.quality);
                 } else {
                     assert_eq!((p.range_m, p.quality), (0.0, 0));

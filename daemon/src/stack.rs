@@ -1,7 +1,8 @@
 //! The node cores in one thread, called in the order the nodes call them under `--sim` (scan ->
 //! perception -> prediction -> decision, then per control period supervisor verdict -> actuation),
-//! and the simulator that `--sim` puts around them, with no iceoryx2 in between: for the latency
-//! and memory benchmarks and the allocation test, which measure the cores themselves.
+//! and the simulator that `--sim` puts around them ([`SimWorld`], the one [`crate::sim::run`]
+//! steps), with no iceoryx2 in between: for the latency and memory benchmarks and the allocation
+//! test, which measure the cores themselves.
 
 use std::path::Path;
 
@@ -17,7 +18,8 @@ use sonic_sim::world::{MAX_HUMANS, World, WorldConfig};
 
 use crate::config::{Config, PolicyConfig};
 use crate::nodes::{
-    ActuationCore, DecisionCore, PerceptionCore, Planner, PredictionCore, SupervisorCore, secs,
+    ActuationCore, DecisionCore, PerceptionCore, Planner, PredictionCore, SupervisorCore,
+    scan_message, secs,
 };
 
 /// Every core and every message between them (the big ones boxed once, at construction).
@@ -128,9 +130,11 @@ pub fn orca_with_onnx(model: &Path) -> anyhow::Result<(Stack, SimWorld, Decision
     Ok((stack, sim, onnx))
 }
 
-/// The simulator as `sonicd --sim` drives it, without iceoryx2: the world seen through the
-/// simulated LiDAR, the robot moved by the wheel commands (Mecanum forward kinematics, yaw 0),
-/// episodes drawn as `sonic-eval` draws them and run back to back. Allocates nothing per step.
+/// The simulator of `sonicd --sim` (what [`crate::sim::run`] steps over iceoryx2 and [`step`]
+/// steps in one thread): the world seen through the simulated LiDAR, the robot moved by the wheel
+/// commands (Mecanum forward kinematics, yaw 0), episodes drawn as `sonic-eval` draws them and run
+/// back to back. Every message it makes is stamped with the simulated time and the episode's epoch
+/// and numbered in one sequence. Allocates nothing per step.
 pub struct SimWorld {
     world: World,
     lidar: Lidar,
@@ -139,6 +143,7 @@ pub struct SimWorld {
     test_seed: u32,
     episode: u32,
     seed: u64,
+    seq: u64,
     ticks_per_step: u32,
     tick_ns: u64,
     now_ns: u64,
@@ -169,6 +174,7 @@ impl SimWorld {
             test_seed,
             episode: 0,
             seed: 0,
+            seq: 0,
             ticks_per_step,
             tick_ns: (world.dt_s * 1e9) as u64 / u64::from(ticks_per_step),
             now_ns: 0,
@@ -196,7 +202,7 @@ impl SimWorld {
     }
 
     /// The command that gives the decision the current episode's goal.
-    pub fn goal_command(&self) -> ipc::Command {
+    pub fn goal_command(&mut self) -> ipc::Command {
         let goal = self.world.robot().goal;
         ipc::Command {
             header: self.header(),
@@ -215,15 +221,21 @@ impl SimWorld {
         self.ticks_per_step
     }
 
+    /// Length of one control period.
+    pub fn tick_s(&self) -> f64 {
+        self.tick_ns as f64 * 1e-9
+    }
+
     /// The simulated time.
     pub fn now_ns(&self) -> u64 {
         self.now_ns
     }
 
-    /// A header stamped now, in the current episode's epoch.
-    fn header(&self) -> ipc::Header {
+    /// The header of the next message: stamped now, in the current episode's epoch.
+    fn header(&mut self) -> ipc::Header {
+        self.seq += 1;
         ipc::Header {
-            seq: 0,
+            seq: self.seq,
             stamp_ns: self.now_ns,
             source_stamp_ns: self.now_ns,
             epoch: self.episode,
@@ -231,8 +243,13 @@ impl SimWorld {
         }
     }
 
+    /// The clock tick that starts the control period now.
+    pub fn clock(&mut self) -> ipc::Header {
+        self.header()
+    }
+
     /// The base's odometry now.
-    pub fn odom(&self) -> ipc::Odometry {
+    pub fn odom(&mut self) -> ipc::Odometry {
         ipc::Odometry {
             header: self.header(),
             pos_m: [self.pos.x as f32, self.pos.y as f32],
@@ -241,38 +258,42 @@ impl SimWorld {
         }
     }
 
-    /// The scan of the world from the robot at the start of the step.
-    pub fn scan(&mut self) -> &ipc::Scan {
+    /// The simulated LiDAR's revolution from the robot at the start of the step, with the header
+    /// of the message that carries it.
+    pub fn laser_scan(&mut self) -> (ipc::Header, &sonic_models::Scan) {
         self.world.person_shapes(&mut self.shapes);
         let pose = LaserPose {
             pos: self.pos,
             yaw_rad: 0.0,
         };
-        let stamp_s = secs(self.now_ns);
         self.lidar.scan(
             &pose,
             &self.shapes,
             &mut self.noise,
-            stamp_s,
+            secs(self.now_ns),
             &mut self.sim_scan,
         );
-        self.scan.header = self.header();
-        self.scan.count = self.sim_scan.points.len() as u32;
-        for (d, p) in self.scan.points.iter_mut().zip(&self.sim_scan.points) {
-            *d = ipc::ScanPoint {
-                angle_rad: p.angle_rad,
-                range_m: p.range_m,
-                quality: u32::from(p.quality),
-            };
-        }
+        (self.header(), &self.sim_scan)
+    }
+
+    /// [`Self::laser_scan`] as the `sonic/scan` message.
+    pub fn scan(&mut self) -> &ipc::Scan {
+        let (header, _) = self.laser_scan();
+        scan_message(header, &self.sim_scan, &mut self.scan);
         &self.scan
     }
 
     /// One control period of the base under `cmd`.
     pub fn drive(&mut self, cmd: &ipc::WheelCommand) {
         let twist = forward_kinematics(&self.actuator, &cmd.wheels_rad_s.map(f64::from));
-        self.vel = Vector2::new(twist.vx_mps, twist.vy_mps);
-        self.pos += self.vel * (self.tick_ns as f64 * 1e-9);
+        // The base's yaw stays 0 (no rotation is ever commanded): base frame = world frame.
+        self.advance(Vector2::new(twist.vx_mps, twist.vy_mps));
+    }
+
+    /// One control period of the base moving at `vel_mps` (world frame).
+    pub fn advance(&mut self, vel_mps: Vector2<f64>) {
+        self.vel = vel_mps;
+        self.pos += self.vel * self.tick_s();
         self.now_ns += self.tick_ns;
     }
 
@@ -296,7 +317,8 @@ pub fn step(stack: &mut Stack, sim: &mut SimWorld) -> Option<EpisodeMetrics> {
     let odom = sim.odom();
     stack.scan(sim.scan(), &odom);
     for _ in 0..sim.ticks_per_step() {
-        let cmd = stack.control(sim.now_ns(), &sim.odom());
+        let odom = sim.odom();
+        let cmd = stack.control(sim.now_ns(), &odom);
         sim.drive(&cmd);
     }
     let done = sim.finish_step();
@@ -309,5 +331,6 @@ pub fn step(stack: &mut Stack, sim: &mut SimWorld) -> Option<EpisodeMetrics> {
 /// Starts the simulator's next episode and gives `stack` its goal.
 pub fn start_episode(stack: &mut Stack, sim: &mut SimWorld) {
     let goal = sim.start_episode();
-    stack.command(&goal, &sim.odom());
+    let odom = sim.odom();
+    stack.command(&goal, &odom);
 }

@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{private_ipc, run_sim};
+use common::{numbers, private_ipc, run_sim};
 use sonic_sim::lidar::LidarConfig;
 use sonic_sim::metrics::{Summary, table_row};
 use sonic_sim::world::WorldConfig;
@@ -12,14 +12,6 @@ use sonicd::config::Config;
 use sonicd::stack::{SimWorld, Stack, start_episode, step};
 
 const EPISODES: usize = 6;
-
-/// The numbers of a metrics row (its label left out).
-fn numbers(row: &str) -> Vec<String> {
-    row.split('|')
-        .skip(3)
-        .map(|c| c.trim().to_owned())
-        .collect()
-}
 
 #[test]
 fn the_stack_in_one_thread_gives_the_metrics_of_sonicd_sim() {

@@ -44,6 +44,14 @@ pub fn metrics_line(stdout: &str) -> String {
         .to_owned()
 }
 
+/// The numbers of a metrics row (its stack and scenario cells left out).
+pub fn numbers(row: &str) -> Vec<String> {
+    row.split('|')
+        .skip(3)
+        .map(|c| c.trim().to_owned())
+        .collect()
+}
+
 /// Runs `sonicd --sim ARGS` to the end on the private iceoryx2 of `ipc` and returns its metrics
 /// row and its log; a failed run fails the test with the log.
 pub fn run_sim(ipc: &Path, args: &[&str]) -> (String, String) {
