@@ -6,7 +6,7 @@ mod common;
 
 use std::process::Command;
 
-use common::{SONICD, private_ipc, run_sim};
+use common::{SONICD, numbers, private_ipc, run_sim};
 
 /// One device run at a time: the emulated LiDAR turns at a fixed rate, and a lidar node starved
 /// of CPU by a parallel run misses a revolution, which the run reports as an error (it never
@@ -24,17 +24,24 @@ fn path_length_m(row: &str) -> f64 {
     cell.split_whitespace().next().unwrap().parse().unwrap()
 }
 
+/// A real A1 sends what the emulator sends (a clockwise sweep, quarter millimetres, 1/64
+/// degree); the detector reads any scan at that resolution in bearing order, so the wire changes
+/// nothing: the same episodes give the same metrics as the simulator's own scans (and, the
+/// direct path being deterministic, the same metrics every run).
 #[test]
-fn scans_through_the_emulated_rplidar_give_the_same_metrics_every_run() {
-    let args = ["--episodes", "2", "--lidar", "emulated"];
-    let (first, log) = sim("emulated-1", &args);
-    assert!(first.starts_with("| sonicd (perception in the loop, RPLIDAR emulator)"));
+fn scans_through_the_emulated_rplidar_give_the_metrics_of_the_direct_path() {
+    let episodes = ["--episodes", "3"];
+    let (emulated, log) = sim(
+        "emulated",
+        &[&episodes[..], &["--lidar", "emulated"]].concat(),
+    );
+    assert!(emulated.starts_with("| sonicd (perception in the loop, RPLIDAR emulator)"));
     assert!(
         log.contains("lidar scanning"),
         "the driver never scanned:\n{log}"
     );
-    let (second, _) = sim("emulated-2", &args);
-    assert_eq!(first, second);
+    let (direct, _) = sim("direct", &episodes);
+    assert_eq!(numbers(&emulated), numbers(&direct), "{emulated}\n{direct}");
 }
 
 #[test]

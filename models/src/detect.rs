@@ -3,10 +3,17 @@
 //! The reference robot runs DR-SPAAM, a learned detector. sonicd starts with a geometric detector
 //! behind the [`Detector`] trait, so that a learned (ONNX) detector can be dropped in later:
 //!
+//! 0. **The scan as the device resolves it.** Each return is read at the RPLIDAR A1's resolution
+//!    (ranges to a quarter millimetre, bearings to 1/64 degree) and the returns are sorted by
+//!    bearing. A real A1 sweeps clockwise and sends exactly those units; the simulator writes
+//!    full-precision floats counter-clockwise. Read this way, the same revolution gives the same
+//!    detections, bit for bit, whichever way it came (digits below the device's resolution are
+//!    noise, and a cusp split or a leg pairing must not depend on the direction of the sweep).
 //! 1. **Segmentation.** The valid returns (range in the configured window; 0 means no return) are
 //!    walked in bearing order, wrapping around the revolution. A segment ends where two neighbouring
 //!    returns are farther apart than `jump_min_m + jump_per_m * range`, or where more than
-//!    `max_gap_beams` beams in a row returned nothing.
+//!    `max_gap_beams` beams in a row returned nothing (beams: the scan's points spread evenly over
+//!    the turn).
 //! 2. **Splitting merged people.** Two people standing shoulder to shoulder give one segment with a
 //!    cusp: the range dips on each body and rises between them. Wide segments are cut at such a
 //!    cusp (a rise then a fall of at least `cusp_depth_m`).
@@ -30,7 +37,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, check_range};
 use crate::frames::Pose2;
-use crate::scan::{MAX_SCAN_POINTS, Scan};
+use crate::scan::{FULL_TURN_Q6, MAX_SCAN_POINTS, Scan, angle_q6, range_q2};
 
 /// Most detections one scan can produce; further ones are dropped.
 pub const MAX_DETECTIONS: usize = 64;
@@ -310,8 +317,11 @@ impl DetectorConfig {
 struct Return {
     p: Vector2<f64>,
     range: f64,
-    /// Index of the beam in the scan (to count beams without a return between two returns).
-    beam: usize,
+    /// Bearing in 1/64 degree, counter-clockwise (orders the returns and counts the beams
+    /// without a return between two of them).
+    q6: u32,
+    /// Range in quarter millimetres (breaks ties of the order).
+    q2: u32,
 }
 
 /// A run of returns `start..start + len` in the (rotated) return buffer.
@@ -358,7 +368,9 @@ impl GeometricDetector {
     /// Whether returns `a` then `b` (in bearing order, `total` beams per revolution) belong to
     /// different objects.
     fn is_break(&self, a: &Return, b: &Return, total: usize) -> bool {
-        let skipped = (b.beam + total - a.beam) % total;
+        let turn = f64::from(FULL_TURN_Q6);
+        let gap_q6 = f64::from((b.q6 + FULL_TURN_Q6 - a.q6) % FULL_TURN_Q6);
+        let skipped = (gap_q6 * total as f64 / turn).round() as usize;
         if skipped > self.config.max_gap_beams + 1 {
             return true;
         }
@@ -366,27 +378,31 @@ impl GeometricDetector {
         (a.p - b.p).norm() > self.config.jump_min_m + self.config.jump_per_m * range
     }
 
-    /// Fills `self.returns` with the scan's valid returns, starting right after a break so that no
-    /// object straddles the end of the buffer.
+    /// Fills `self.returns` with the scan's valid returns at the device's resolution, in bearing
+    /// order from right after a break so that no object straddles the end of the buffer.
     fn collect_returns(&mut self, scan: &Scan) {
         self.returns.clear();
-        for (beam, pt) in scan.points.iter().enumerate() {
-            let range = f64::from(pt.range_m);
-            let angle = f64::from(pt.angle_rad);
-            if !(range.is_finite() && angle.is_finite())
-                || range < self.config.range_min_m
-                || range > self.config.range_max_m
-            {
+        for pt in &scan.points {
+            if !(pt.range_m.is_finite() && pt.angle_rad.is_finite() && pt.range_m >= 0.0) {
                 continue;
             }
+            let (q2, q6) = (range_q2(pt.range_m), angle_q6(pt.angle_rad));
+            let range = f64::from(q2) / 4000.0;
+            if range < self.config.range_min_m || range > self.config.range_max_m {
+                continue;
+            }
+            let angle = f64::from(q6) * std::f64::consts::TAU / f64::from(FULL_TURN_Q6);
             let (s, c) = angle.sin_cos();
             // Capacity equals the scan's capacity, so this cannot fail.
             let _ = self.returns.push(Return {
                 p: Vector2::new(c * range, s * range),
                 range,
-                beam,
+                q6,
+                q2,
             });
         }
+        // Counter-clockwise whatever the sweep; equal keys are equal returns.
+        self.returns.sort_unstable_by_key(|r| (r.q6, r.q2));
         let n = self.returns.len();
         if n < 2 {
             return;
@@ -726,6 +742,68 @@ mod tests {
     fn person_across_the_scan_seam_is_one_detection() {
         let out = detect(&[(v(3.0, 0.0), 0.4)], &[], Noise::default(), 0);
         assert_eq!(out.detections.len(), 1, "{:?}", out.detections);
+    }
+
+    /// `scan` swept clockwise from 0 degrees, as an A1 sweeps (0, 359, ..., 1 degree).
+    fn clockwise(scan: &Scan) -> Scan {
+        let mut out = scan.clone();
+        out.points[1..].reverse();
+        out
+    }
+
+    /// `scan` at the A1's resolution, decoded as `sonic_drivers::rplidar` decodes a standard
+    /// sample: a quarter millimetre over 4000, 1/64 degree times the f32 unit angle.
+    fn on_the_wire(scan: &Scan) -> Scan {
+        let mut out = scan.clone();
+        for p in out.points.iter_mut() {
+            p.range_m = range_q2(p.range_m) as f32 / 4000.0;
+            p.angle_rad =
+                angle_q6(p.angle_rad) as f32 * (std::f32::consts::TAU / FULL_TURN_Q6 as f32);
+        }
+        out
+    }
+
+    #[test]
+    fn the_sweep_direction_and_the_wire_precision_change_no_detection() {
+        let mut rng = ChaCha8Rng::seed_from_u64(5);
+        let mut walkers = crate::synthetic::Walkers::new(20, 4.0, &mut rng);
+        let mut d = GeometricDetector::new(&DetectorConfig::default()).unwrap();
+        let (mut circles, mut scan) = (heapless::Vec::new(), Scan::default());
+        let mut detected = 0;
+        for step in 0..40 {
+            walkers.advance(0.25);
+            walkers.circles(&mut circles);
+            // Two people shoulder to shoulder across the sweep's start at 0 degrees (a cusp to
+            // split where the revolution wraps).
+            let _ = circles.push((v(3.0, 0.4 + 0.01 * step as f64), 0.4));
+            let _ = circles.push((v(3.0, -0.41), 0.4));
+            let scene = Scene {
+                circles: &circles,
+                walls: &[(v(-6.0, 6.0), v(6.0, 6.0))],
+            };
+            cast(
+                &scene,
+                360,
+                12.0,
+                Noise::default(),
+                &mut rng,
+                0.0,
+                &mut scan,
+            );
+            let mut reference = DetectionSet::default();
+            d.step(&scan, &mut reference);
+            detected += reference.detections.len();
+            for variant in [
+                clockwise(&scan),
+                on_the_wire(&scan),
+                clockwise(&on_the_wire(&scan)),
+            ] {
+                let mut out = DetectionSet::default();
+                d.step(&variant, &mut out);
+                assert_eq!(out.detections, reference.detections, "step {step}");
+            }
+        }
+        assert!(detected > 200, "{detected} detections");
     }
 
     #[test]

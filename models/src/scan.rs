@@ -23,3 +23,19 @@ pub struct Scan {
     /// The readings in the order they were measured.
     pub points: heapless::Vec<ScanPoint, MAX_SCAN_POINTS>,
 }
+
+/// One full turn in the RPLIDAR's angle unit, 1/64 degree.
+pub const FULL_TURN_Q6: u32 = 360 * 64;
+
+/// `range_m` in the A1's range unit, a quarter millimetre (what a standard-scan sample carries),
+/// rounded to the nearest; for a finite, non-negative range (saturates beyond `u32`).
+pub fn range_q2(range_m: f32) -> u32 {
+    (f64::from(range_m) * 4000.0).round() as u32
+}
+
+/// The bearing `angle_rad` (counter-clockwise, any turn) in 1/64 degree, rounded to the nearest,
+/// in `[0, FULL_TURN_Q6)`; for a finite angle.
+pub fn angle_q6(angle_rad: f32) -> u32 {
+    let turns = (f64::from(angle_rad) / std::f64::consts::TAU).rem_euclid(1.0);
+    (turns * f64::from(FULL_TURN_Q6)).round() as u32 % FULL_TURN_Q6
+}

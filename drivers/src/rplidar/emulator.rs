@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use sonic_models::scan::Scan;
+use sonic_models::scan::{Scan, range_q2};
 use tracing::{debug, info, warn};
 
 use super::protocol::{
@@ -582,7 +582,7 @@ impl Device {
         self.control.lock().stats.scans += 1;
     }
 
-    /// Ranges (mm) and qualities of revolution `rev` on this stream's angle grid.
+    /// Ranges (quarter millimetres) and qualities of revolution `rev` on this stream's angle grid.
     fn ensure_grid(&mut self, rev: u64) {
         if self.grid_rev == Some(rev) {
             return;
@@ -597,12 +597,14 @@ impl Device {
             .points
             .iter()
             .map(|p| {
-                let mm = if p.range_m.is_finite() && p.range_m > 0.0 {
-                    (p.range_m * 1000.0).round().min(16383.0) as u16
+                // A standard sample carries a quarter millimetre (express capsules whole ones), to
+                // at most 16.383 m.
+                let q2 = if p.range_m.is_finite() && p.range_m > 0.0 {
+                    range_q2(p.range_m).min(16383 * 4) as u16
                 } else {
                     0
                 };
-                (u32::from(ccw_rad_to_q6_cw(p.angle_rad)), mm, p.quality)
+                (u32::from(ccw_rad_to_q6_cw(p.angle_rad)), q2, p.quality)
             })
             .collect();
         pts.sort_unstable_by_key(|p| p.0);
@@ -639,12 +641,12 @@ impl Device {
             Streaming::Standard => {
                 while self.sent < due {
                     let i = self.sent;
-                    let (mm, q) = self.sample_value(i);
+                    let (q2, q) = self.sample_value(i);
                     let s = Sample {
                         start: i.is_multiple_of(self.samples_per_rev),
                         quality: q,
                         angle_q6: self.grid_angle(i),
-                        distance_q2: mm.saturating_mul(4),
+                        distance_q2: q2,
                     };
                     let mut f = s.encode();
                     if self
@@ -665,7 +667,7 @@ impl Device {
                     for (k, c) in cabins.iter_mut().enumerate() {
                         let a = self.sample_value(i0 + 2 * k as u64).0;
                         let b = self.sample_value(i0 + 2 * k as u64 + 1).0;
-                        c.distance_mm = [a, b];
+                        c.distance_mm = [a, b].map(|q2| (q2 + 2) / 4);
                     }
                     let cap = Capsule {
                         start: i0 == 0,
