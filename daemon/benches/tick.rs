@@ -63,7 +63,7 @@ fn main() -> anyhow::Result<()> {
     };
     let model = concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/../models/assets/sonic-compact-s42.onnx"
+        "/../models/assets/sonic-oracle-s42.onnx"
     );
     let (mut stack, mut sim, mut onnx) = orca_with_onnx(model.as_ref())?;
 

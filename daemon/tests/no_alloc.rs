@@ -77,7 +77,7 @@ const STEPS: usize = 3000;
 
 /// The shipped policy.
 fn model_path() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/assets/sonic-compact-s42.onnx")
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/assets/sonic-oracle-s42.onnx")
 }
 
 #[test]

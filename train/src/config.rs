@@ -262,8 +262,9 @@ pub struct TrainConfig {
 impl Default for TrainConfig {
     /// Tuned for 2 CPU cores (docs/training.md): the compact network, 64 envs x 64 steps (learning
     /// is bound by the per-op cost of small batches: 64 envs give 2.4x the steps/s of 16), 4 epochs
-    /// of 4 mini-batches, lr 3e-4 (10x the paper's, which assumes 2e7 steps), std 0.3, and the
-    /// ORCA expert's guidance (weight 10, over the first 1e6 steps). docs/training.md says why.
+    /// of 4 mini-batches, lr 3e-4 (10x the paper's, which assumes 2e7 steps), std 0.3, the
+    /// reference's lambda learning rate, and the privileged teacher's guidance (weight 10, falling
+    /// to 0 at 4e6 steps, so 6.7 at the end of the 1.31e6-step run). docs/training.md says why.
     fn default() -> Self {
         let mut env = SonicEnvConfig::default();
         env.world.ground_truth_futures = false;
@@ -272,7 +273,7 @@ impl Default for TrainConfig {
             net: NetConfig::COMPACT,
             variant: Variant::Sonic,
             seed: 42,
-            total_steps: 2_000_000,
+            total_steps: 1_310_720,
             penalty_coef: 1.0,
             ppo: PpoConfig {
                 num_envs: 64,
@@ -290,7 +291,7 @@ impl Default for TrainConfig {
             imitation: ImitationConfig {
                 expert: Expert::Oracle,
                 coef: 10.0,
-                decay_steps: 1_000_000,
+                decay_steps: 4_000_000,
             },
             checkpoint_every: 20,
             env,
