@@ -65,7 +65,6 @@ pub struct OracleRobot {
     /// The clone at the last rolled step, the world's step count the rollout starts from, and the
     /// crowd at steps 0..=HORIZON + DANGER_WINDOW from there.
     cache: Option<(World, u32, VecDeque<Crowd>)>,
-    candidates: Vec<Plan>,
     orca: OrcaRobot,
     /// Arrival steps by which ORCA's velocity is preferred (0: not a candidate at all).
     orca_preference_steps: f64,
@@ -107,27 +106,25 @@ impl OracleRobot {
             }
         }
     }
+}
 
-    fn candidates(&mut self, max_speed: f64) -> &[Plan] {
-        if self.candidates.is_empty() {
-            self.candidates.push(Plan {
-                vel: Vector2::zeros(),
-                hold: HORIZON,
-            });
-            for &hold in &HOLDS {
-                for k in 0..HEADINGS {
-                    let a = TAU * k as f64 / HEADINGS as f64;
-                    for s in SPEEDS {
-                        self.candidates.push(Plan {
-                            vel: Vector2::new(a.cos(), a.sin()) * (s * max_speed),
-                            hold,
-                        });
-                    }
-                }
-            }
-        }
-        &self.candidates
-    }
+/// The candidate plans for a robot of maximum speed `max_speed`: standing still, then every
+/// heading and speed held for each of `HOLDS`.
+fn candidates(max_speed: f64) -> impl Iterator<Item = Plan> {
+    let stop = Plan {
+        vel: Vector2::zeros(),
+        hold: HORIZON,
+    };
+    let moves = HOLDS.into_iter().flat_map(move |hold| {
+        (0..HEADINGS).flat_map(move |k| {
+            let a = TAU * k as f64 / HEADINGS as f64;
+            SPEEDS.map(|s| Plan {
+                vel: Vector2::new(a.cos(), a.sin()) * (s * max_speed),
+                hold,
+            })
+        })
+    });
+    std::iter::once(stop).chain(moves)
 }
 
 /// Steps `clone` HORIZON + DANGER_WINDOW times with the robot action `action(k)` at step k, and
@@ -206,13 +203,11 @@ impl RobotPolicy for OracleRobot {
     }
 
     fn act(&mut self, world: &World) -> Vector2<f64> {
-        let max_speed = world.robot().v_pref_mps;
-        self.candidates(max_speed);
         self.crowd_future(world);
-        let (Some((_, _, crowd)), plans) = (&self.cache, &self.candidates) else {
+        let Some((_, _, crowd)) = &self.cache else {
             return Vector2::zeros();
         };
-        let mut scored: Vec<(f64, Plan)> = Vec::with_capacity(plans.len() + HOLDS.len());
+        let mut scored: Vec<(f64, Plan)> = Vec::new();
         if self.orca_preference_steps > 0.0 {
             let vel = self.orca.act(world);
             scored.extend(HOLDS.map(|hold| {
@@ -220,7 +215,7 @@ impl RobotPolicy for OracleRobot {
                 (score(plan, world, crowd) - self.orca_preference_steps, plan)
             }));
         }
-        scored.extend(plans.iter().map(|&p| (score(p, world, crowd), p)));
+        scored.extend(candidates(world.robot().v_pref_mps).map(|p| (score(p, world, crowd), p)));
         // Stable sort: ties keep the candidate order, so the choice is deterministic.
         scored.sort_by(|a, b| a.0.total_cmp(&b.0));
         if world.config().visible_robot {
@@ -334,13 +329,13 @@ mod tests {
 
     #[test]
     fn candidates_cover_every_heading_speed_and_hold() {
-        let mut o = OracleRobot::default();
         assert_eq!(
-            o.candidates(1.0).len(),
+            candidates(1.0).count(),
             1 + HOLDS.len() * HEADINGS * SPEEDS.len()
         );
         let world = World::new(&WorldConfig::default()).unwrap();
-        let path = robot_path(o.candidates[1], world.robot().pos, &world);
+        let plan = candidates(world.robot().v_pref_mps).nth(1).unwrap();
+        let path = robot_path(plan, world.robot().pos, &world);
         assert_eq!(path.len(), HORIZON);
         assert!(
             path.iter()

@@ -445,10 +445,7 @@ impl World {
             }
             _ => 0,
         };
-        let policy = match self.cfg.scenario {
-            Scenario::SocialForce => HumanPolicy::SocialForce,
-            _ => HumanPolicy::Orca,
-        };
+        let policy = self.human_policy();
         for i in 0..self.cfg.humans.count {
             let human = self.spawn_human(i < rushing);
             // Capacity is checked by `validate`.
@@ -787,6 +784,14 @@ impl World {
         }
     }
 
+    /// How the scenario's humans decide.
+    fn human_policy(&self) -> HumanPolicy {
+        match self.cfg.scenario {
+            Scenario::SocialForce => HumanPolicy::SocialForce,
+            _ => HumanPolicy::Orca,
+        }
+    }
+
     /// A copy of this world that no longer computes the ground-truth futures: a planner's
     /// look-ahead, which steps the copy many times and needs only where everybody goes.
     pub fn without_futures(&self) -> World {
@@ -807,10 +812,7 @@ impl World {
                 format!("at most {MAX_HUMANS}"),
             ));
         }
-        let policy = match self.cfg.scenario {
-            Scenario::SocialForce => HumanPolicy::SocialForce,
-            _ => HumanPolicy::Orca,
-        };
+        let policy = self.human_policy();
         self.robot = robot;
         self.potential = -(robot.pos - robot.goal).norm();
         self.humans.clear();
