@@ -68,6 +68,19 @@ pub struct OracleRobot {
     orca: OrcaRobot,
     /// Arrival steps by which ORCA's velocity is preferred (0: not a candidate at all).
     orca_preference_steps: f64,
+    /// What the planner knows of the crowd's future.
+    foresight: Foresight,
+}
+
+/// What the planner knows of the crowd's future.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Foresight {
+    /// The true future, rolled through a clone of the world (privileged).
+    #[default]
+    True,
+    /// The visible humans, each walking on at its current velocity: what a policy's constant-velocity
+    /// predictions tell it (no privileged information).
+    ConstantVelocity,
 }
 
 fn crowd_of(world: &World) -> Crowd {
@@ -83,6 +96,15 @@ impl OracleRobot {
         Self {
             orca_preference_steps: TEACHER_ORCA_PREFERENCE_STEPS,
             ..Self::default()
+        }
+    }
+
+    /// The teacher of [`OracleRobot::teacher`] planning on the constant-velocity future of the
+    /// visible humans, so that its labels depend only on what a student observes.
+    pub fn constant_velocity_teacher() -> Self {
+        Self {
+            foresight: Foresight::ConstantVelocity,
+            ..Self::teacher()
         }
     }
 
@@ -125,6 +147,21 @@ fn candidates(max_speed: f64) -> impl Iterator<Item = Plan> {
         })
     });
     std::iter::once(stop).chain(moves)
+}
+
+/// The visible humans at steps 0..=HORIZON + DANGER_WINDOW, each at its current velocity.
+fn constant_velocity_future(world: &World) -> VecDeque<Crowd> {
+    let dt = world.config().dt_s;
+    (0..=HORIZON + DANGER_WINDOW)
+        .map(|k| {
+            world
+                .humans()
+                .iter()
+                .filter(|h| h.visible)
+                .map(|h| (h.pos + h.vel * (k as f64 * dt), h.radius_m))
+                .collect()
+        })
+        .collect()
 }
 
 /// Steps `clone` HORIZON + DANGER_WINDOW times with the robot action `action(k)` at step k, and
@@ -195,7 +232,12 @@ fn score(plan: Plan, world: &World, crowd: &VecDeque<Crowd>) -> f64 {
 
 impl RobotPolicy for OracleRobot {
     fn name(&self) -> String {
-        "oracle".into()
+        match (self.foresight, self.orca_preference_steps > 0.0) {
+            (Foresight::True, false) => "oracle",
+            (Foresight::True, true) => "teacher",
+            (Foresight::ConstantVelocity, _) => "cv-teacher",
+        }
+        .into()
     }
 
     fn reset(&mut self) {
@@ -203,9 +245,19 @@ impl RobotPolicy for OracleRobot {
     }
 
     fn act(&mut self, world: &World) -> Vector2<f64> {
-        self.crowd_future(world);
-        let Some((_, _, crowd)) = &self.cache else {
-            return Vector2::zeros();
+        let extrapolated;
+        let crowd = match self.foresight {
+            Foresight::True => {
+                self.crowd_future(world);
+                let Some((_, _, crowd)) = &self.cache else {
+                    return Vector2::zeros();
+                };
+                crowd
+            }
+            Foresight::ConstantVelocity => {
+                extrapolated = constant_velocity_future(world);
+                &extrapolated
+            }
         };
         let mut scored: Vec<(f64, Plan)> = Vec::new();
         if self.orca_preference_steps > 0.0 {
@@ -218,7 +270,7 @@ impl RobotPolicy for OracleRobot {
         scored.extend(candidates(world.robot().v_pref_mps).map(|p| (score(p, world, crowd), p)));
         // Stable sort: ties keep the candidate order, so the choice is deterministic.
         scored.sort_by(|a, b| a.0.total_cmp(&b.0));
-        if world.config().visible_robot {
+        if world.config().visible_robot && self.foresight == Foresight::True {
             // Humans react to the robot: score the best plans on the crowd that reacts to each.
             let best = scored
                 .iter()
@@ -315,6 +367,7 @@ mod tests {
         for (name, oracle) in [
             ("planner", OracleRobot::default()),
             ("teacher", OracleRobot::teacher()),
+            ("constant-velocity teacher", OracleRobot::constant_velocity_teacher()),
         ] {
             for visible in [false, true] {
                 let (event, gap) = head_on(&mut oracle.clone(), visible);

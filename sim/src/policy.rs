@@ -122,10 +122,14 @@ impl RobotPolicy for StraightRobot {
     }
 }
 
-/// The baseline named `name` (`orca`, `sf`, `straight`, or `oracle`, the privileged teacher).
+/// The baseline named `name` (`orca`, `sf`, `straight`, `oracle`, the privileged teacher, or
+/// `cv-teacher`, the teacher planning on the constant-velocity future).
 pub fn baseline(name: &str) -> Option<Box<dyn RobotPolicy>> {
     match name {
         "oracle" => Some(Box::new(crate::oracle::OracleRobot::default())),
+        "cv-teacher" => Some(Box::new(
+            crate::oracle::OracleRobot::constant_velocity_teacher(),
+        )),
         "orca" => Some(Box::new(OrcaRobot::default())),
         "sf" => Some(Box::new(SocialForceRobot)),
         "straight" => Some(Box::new(StraightRobot)),

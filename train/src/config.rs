@@ -181,6 +181,10 @@ pub enum Expert {
     /// The privileged teacher, which plans on the crowd's true future and prefers ORCA's velocity
     /// where that is safe (`sonic_sim::oracle::OracleRobot::teacher`).
     Oracle,
+    /// The same teacher planning on the constant-velocity future of the visible humans: labels
+    /// that depend only on what the student observes
+    /// (`sonic_sim::oracle::OracleRobot::constant_velocity_teacher`).
+    CvTeacher,
 }
 
 impl Expert {
@@ -190,6 +194,7 @@ impl Expert {
             Expert::None => None,
             Expert::Orca => Some(Box::new(OrcaRobot::default())),
             Expert::Oracle => Some(Box::new(OracleRobot::teacher())),
+            Expert::CvTeacher => Some(Box::new(OracleRobot::constant_velocity_teacher())),
         }
     }
 }

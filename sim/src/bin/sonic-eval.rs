@@ -22,7 +22,8 @@ use sonic_sim::world::{Scenario, WorldConfig};
 #[command(version, about)]
 struct Args {
     /// Robot policy: orca, sf, straight, oracle (the privileged teacher, which sees the crowd's true
-    /// future) or onnx:PATH (a policy exported by sonic-train).
+    /// future), cv-teacher (the trainer's teacher on the constant-velocity future) or onnx:PATH (a
+    /// policy exported by sonic-train).
     #[arg(long, default_value = "orca")]
     policy: String,
     /// Scenario: in-distribution, rushing or social-force.
@@ -116,7 +117,7 @@ fn policy_factory(name: &str) -> Result<PolicyFactory, ConfigError> {
         }));
     }
     baseline(name)
-        .ok_or_else(|| ConfigError::new("policy", name, "one of orca, sf, straight, oracle"))?;
+        .ok_or_else(|| ConfigError::new("policy", name, "one of orca, sf, straight, oracle, cv-teacher"))?;
     let name = name.to_owned();
     // Checked just above, so every later call succeeds.
     Ok(Box::new(move || {
