@@ -54,6 +54,11 @@ enum Command {
         /// Continue from OUT/checkpoint.toml if it exists (`--steps` may extend the run).
         #[arg(long)]
         resume: bool,
+        /// Start the networks from the weights of the checkpoint in this run directory
+        /// (fine-tuning under this run's config; the network must be the same). With `--resume`,
+        /// only when OUT holds no checkpoint yet.
+        #[arg(long)]
+        init: Option<PathBuf>,
     },
     /// Export the policy of a checkpoint directory to ONNX.
     Export {
@@ -109,6 +114,7 @@ fn main() -> anyhow::Result<()> {
             envs,
             seed,
             resume,
+            init,
         } => {
             let saved = out.join(sonic_train::trainer::CHECKPOINT_FILE).exists()
                 || out.join("checkpoint.json").exists();
@@ -127,7 +133,11 @@ fn main() -> anyhow::Result<()> {
             } else {
                 let cfg =
                     build_config(config.as_deref(), paper, preset, variant, steps, envs, seed)?;
-                Trainer::new(&cfg)?
+                match init {
+                    Some(dir) => Trainer::init_from(&cfg, &dir)
+                        .with_context(|| format!("starting from {}", dir.display()))?,
+                    None => Trainer::new(&cfg)?,
+                }
             };
             train(&mut trainer, &out)
         }

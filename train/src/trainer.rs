@@ -834,9 +834,8 @@ impl Trainer {
         Ok(())
     }
 
-    /// Resumes the run saved in `dir`: the networks, optimisers, lambda, RNGs, statistics and every
-    /// env's episode (replayed from its seed and actions) are as they were.
-    pub fn resume(dir: &Path) -> Result<Self, TrainError> {
+    /// Reads the checkpoint in `dir`: its metadata and its tensors, in the order `save` wrote them.
+    fn read_checkpoint(dir: &Path) -> Result<(CheckpointMeta, Vec<Vec<f32>>), TrainError> {
         let m = dir.join(CHECKPOINT_FILE);
         let w = dir.join("weights.bin");
         let legacy = dir.join("checkpoint.json");
@@ -850,7 +849,6 @@ impl Trainer {
             toml::from_str(&text).map_err(|e| ckpt_err(&m, e))?
         };
         let bytes = std::fs::read(&w).map_err(|e| ckpt_err(&w, e))?;
-        let mut t = Self::new(&meta.config)?;
         let total: usize = meta.tensor_sizes.iter().sum();
         if bytes.len() != total * 4 {
             return Err(ckpt_err(
@@ -868,6 +866,49 @@ impl Trainer {
             at += 4 * n;
             tensors.push(v);
         }
+        Ok((meta, tensors))
+    }
+
+    /// Loads the networks' parameters, actor-critic then cost critic, into this trainer.
+    fn load_params(&mut self, w: &Path, params: Vec<Vec<f32>>) -> Result<(), TrainError> {
+        let sizes = |v: &[Vec<f32>]| v.iter().map(Vec::len).collect::<Vec<_>>();
+        let mut expected = sizes(&self.ac_params);
+        expected.extend(sizes(&self.cost_params));
+        if sizes(&params) != expected {
+            return Err(ckpt_err(w, "tensor sizes do not match the network"));
+        }
+        let mut params = params;
+        self.cost_params = params.split_off(self.ac_params.len());
+        self.ac_params = params;
+        self.ac = net::load(self.ac.clone(), &self.ac_params);
+        self.cost = net::load(self.cost.clone(), &self.cost_params);
+        Ok(())
+    }
+
+    /// A new run of `cfg` whose networks start from the weights of the checkpoint in `dir`
+    /// (fine-tuning; the network config must be the same). Optimisers, lambda, RNGs, statistics
+    /// and episodes start fresh, as in [`Trainer::new`].
+    pub fn init_from(cfg: &TrainConfig, dir: &Path) -> Result<Self, TrainError> {
+        let (meta, mut tensors) = Self::read_checkpoint(dir)?;
+        if meta.config.net != cfg.net {
+            return Err(ckpt_err(
+                dir,
+                "its network config differs from this run's ([net])",
+            ));
+        }
+        let mut t = Self::new(cfg)?;
+        tensors.truncate(t.ac_params.len() + t.cost_params.len());
+        t.load_params(&dir.join("weights.bin"), tensors)?;
+        Ok(t)
+    }
+
+    /// Resumes the run saved in `dir`: the networks, optimisers, lambda, RNGs, statistics and every
+    /// env's episode (replayed from its seed and actions) are as they were.
+    pub fn resume(dir: &Path) -> Result<Self, TrainError> {
+        let m = dir.join(CHECKPOINT_FILE);
+        let w = dir.join("weights.bin");
+        let (meta, mut tensors) = Self::read_checkpoint(dir)?;
+        let mut t = Self::new(&meta.config)?;
         let (na, nc) = (t.ac_params.len(), t.cost_params.len());
         if tensors.len() != 3 * (na + nc) {
             return Err(ckpt_err(
@@ -879,25 +920,15 @@ impl Trainer {
                 ),
             ));
         }
-        let mut it = tensors.into_iter();
-        let mut take = |k: usize| (&mut it).take(k).collect::<Vec<_>>();
-        t.ac_params = take(na);
-        t.cost_params = take(nc);
+        let mut moments = tensors.split_off(na + nc).into_iter();
+        t.load_params(&w, tensors)?;
+        let mut take = |k: usize| (&mut moments).take(k).collect::<Vec<_>>();
         t.ac_adam.m = take(na);
         t.ac_adam.v = take(na);
         t.cost_adam.m = take(nc);
         t.cost_adam.v = take(nc);
         t.ac_adam.t = meta.ac_adam_t;
         t.cost_adam.t = meta.cost_adam_t;
-        let check = |fresh: &[Vec<f32>], loaded: &[Vec<f32>]| {
-            fresh.iter().zip(loaded).all(|(a, b)| a.len() == b.len())
-        };
-        let fresh_ac: Vec<Vec<f32>> = net::flatten(&t.ac).into_iter().map(|p| p.values).collect();
-        if !check(&fresh_ac, &t.ac_params) {
-            return Err(ckpt_err(&w, "tensor sizes do not match the network"));
-        }
-        t.ac = net::load(t.ac.clone(), &t.ac_params);
-        t.cost = net::load(t.cost.clone(), &t.cost_params);
         t.update = meta.update;
         t.steps = meta.steps;
         t.lagrange = meta.lagrange;

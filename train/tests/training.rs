@@ -172,3 +172,32 @@ fn same_config_same_run_whatever_the_thread_count() {
     };
     assert_eq!(run(1), run(2));
 }
+
+#[test]
+fn a_run_started_from_a_checkpoint_keeps_its_weights_and_only_its_weights() {
+    let cfg = tiny();
+    let dir = std::env::temp_dir().join(format!("sonic-train-init-{}", std::process::id()));
+    let mut first = Trainer::new(&cfg).unwrap();
+    first.update().unwrap();
+    first.save(&dir).unwrap();
+    // A new config (another seed, learning rate and expert) over the same network.
+    let mut tuned = cfg.clone();
+    tuned.seed += 1;
+    tuned.ppo.lr = 1e-4;
+    tuned.imitation.expert = Expert::Orca;
+    let started = Trainer::init_from(&tuned, &dir).unwrap();
+    assert_eq!(started.actor_params(), first.actor_params());
+    assert_eq!(started.cost_params(), first.cost_params());
+    assert_eq!(started.updates_done(), 0);
+    assert_eq!(started.steps_done(), 0);
+    assert_ne!(
+        Trainer::new(&tuned).unwrap().actor_params(),
+        first.actor_params()
+    );
+    // Another network cannot start from it.
+    let mut wider = tuned.clone();
+    wider.net.mlp = 32;
+    let err = Trainer::init_from(&wider, &dir).err().unwrap().to_string();
+    assert!(err.contains("network config"), "{err}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
