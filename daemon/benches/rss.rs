@@ -5,7 +5,8 @@
 //!
 //! `cargo bench -p sonicd --bench rss` (`SONIC_BENCH_STEPS=N` for another step count).
 
-use sonicd::stack::{orca_with_onnx, step};
+use sonicd::config::StandIn;
+use sonicd::stack::{stand_in_with_onnx, step};
 
 const WARM_UP_STEPS: usize = 1000;
 
@@ -29,7 +30,7 @@ fn main() -> anyhow::Result<()> {
         env!("CARGO_MANIFEST_DIR"),
         "/../models/assets/sonic-oracle-s42.onnx"
     );
-    let (mut stack, mut sim, mut onnx) = orca_with_onnx(model.as_ref())?;
+    let (mut stack, mut sim, mut onnx) = stand_in_with_onnx(StandIn::Orca, model.as_ref())?;
     let mut episodes = 0usize;
     let mut run = |n: usize| -> anyhow::Result<()> {
         for _ in 0..n {

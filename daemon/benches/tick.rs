@@ -10,8 +10,9 @@
 
 use std::time::Instant;
 
+use sonicd::config::StandIn;
 use sonicd::runtime::clock_ns;
-use sonicd::stack::{orca_with_onnx, start_episode};
+use sonicd::stack::{stand_in_with_onnx, start_episode};
 
 const WARM_UP_STEPS: usize = 200;
 
@@ -65,7 +66,7 @@ fn main() -> anyhow::Result<()> {
         env!("CARGO_MANIFEST_DIR"),
         "/../models/assets/sonic-oracle-s42.onnx"
     );
-    let (mut stack, mut sim, mut onnx) = orca_with_onnx(model.as_ref())?;
+    let (mut stack, mut sim, mut onnx) = stand_in_with_onnx(StandIn::Orca, model.as_ref())?;
 
     let names = [
         "perception",

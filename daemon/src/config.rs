@@ -108,12 +108,24 @@ pub struct DevicesConfig {
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]
 #[serde(deny_unknown_fields)]
 pub struct PolicyConfig {
-    /// ONNX file; empty selects the ORCA planner.
+    /// ONNX file; empty selects `planner`.
     pub model: String,
+    /// The planner without a model.
+    pub planner: StandIn,
     /// ORCA planner: every person is planned around with at least this radius.
     pub orca_person_radius_m: f64,
     /// ORCA planner: predicted positions of each person that are agents besides the current one.
     pub orca_predicted_steps: u32,
+}
+
+/// The planner that stands in for a trained policy.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum StandIn {
+    /// ORCA on the predicted people.
+    Orca,
+    /// The constant-velocity planner (the trainer's teacher) on the predicted people.
+    Mpc,
 }
 
 /// Operating modes.
@@ -500,6 +512,7 @@ mod tests {
             ("[rates]\nactuation_hz = nan\n", "rates.actuation_hz"),
             ("[robot]\nwarp = 9\n", "warp"),
             ("[modes]\ninitial = \"dance\"\n", "modes.initial"),
+            ("[policy]\nplanner = \"rrt\"\n", "planner"),
             ("[robot]\nstop_within_s = 0.05\n", "robot.stop_within_s"),
             (
                 "[realtime]\nfifo_priority = 120\n",

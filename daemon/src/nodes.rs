@@ -15,6 +15,7 @@ use sonic_models::predict::{ConstantVelocity, PersonPrediction, PredictionSet, P
 use sonic_models::track::{Track, TrackSet, Tracker};
 use sonic_models::{Pose2, Scan};
 use sonic_sim::Body;
+use sonic_sim::oracle::{Ego, plan_constant_velocity};
 use sonic_sim::orca::{Decider, Orca, OrcaConfig};
 
 use crate::config::Config;
@@ -217,8 +218,75 @@ pub enum Planner {
     Onnx(Box<OnnxPolicy>),
     /// ORCA on the predicted people (each person's current position and its first
     /// `policy.orca_predicted_steps` predicted positions are agents, the predicted ones grown by
-    /// their DtACI radii): the stand-in while no trained policy is configured.
+    /// their DtACI radii): a stand-in while no trained policy is configured.
     Orca(Orca),
+    /// The constant-velocity planner (`sonic_sim::oracle::plan_constant_velocity`, the trainer's
+    /// teacher) on the reported people, each at least `policy.orca_person_radius_m` wide and
+    /// walking on at its predicted velocity; it prefers the ORCA planner's velocity where that is
+    /// safe and hardly slower. The other stand-in.
+    Mpc(Orca),
+}
+
+/// What the stand-in planners need of the robot and the config.
+struct Planning {
+    max_speed_mps: f64,
+    robot_radius_m: f64,
+    /// Every person is planned around with at least this radius.
+    person_radius_m: f64,
+    /// Predicted positions of each person that are ORCA agents besides the current one.
+    predicted_steps: usize,
+    dt_s: f64,
+}
+
+impl Planning {
+    /// The ORCA planner's velocity for `robot` among the reported people of `predictions`.
+    fn orca_velocity(
+        &self,
+        orca: &mut Orca,
+        predictions: &PredictionSet,
+        radii: &RadiusSet,
+        robot: RobotState,
+    ) -> Vector2<f64> {
+        let (dt, min_radius_m, steps) = (self.dt_s, self.person_radius_m, self.predicted_steps);
+        let agents = predictions
+            .people
+            .iter()
+            .zip(&radii.people)
+            .filter(|(p, _)| p.reported)
+            .flat_map(move |(p, r)| {
+                // The constant-velocity prediction's velocity, as the reference baseline gives
+                // each future slice its velocity.
+                let vel = (p.future[0] - p.pos) / dt;
+                let now = Body {
+                    pos: p.pos,
+                    vel,
+                    radius_m: p.radius_m.max(min_radius_m),
+                };
+                let ahead = p
+                    .future
+                    .iter()
+                    .zip(r.radii_m)
+                    .take(steps)
+                    .map(move |(f, u)| Body {
+                        pos: *f,
+                        vel,
+                        radius_m: now.radius_m + u.clamp(0.0, 1.0),
+                    });
+                std::iter::once(now).chain(ahead)
+            });
+        let me = Decider {
+            body: Body {
+                pos: robot.pos,
+                vel: robot.vel,
+                radius_m: self.robot_radius_m,
+            },
+            goal: robot.goal,
+            pref_speed_mps: self.max_speed_mps,
+            max_speed_mps: self.max_speed_mps,
+            neighbor_dist_m: 10.0,
+        };
+        orca.crowdnav_velocity(&me, agents, &OrcaConfig::default(), dt)
+    }
 }
 
 /// Observation and policy (the decision node).
@@ -230,11 +298,7 @@ pub struct DecisionCore {
     predictions: PredictionSet,
     radii: RadiusSet,
     observation: Observation,
-    max_speed_mps: f64,
-    robot_radius_m: f64,
-    orca_person_radius_m: f64,
-    orca_predicted_steps: usize,
-    dt_s: f64,
+    planning: Planning,
     epoch: u32,
     seq: u64,
 }
@@ -253,11 +317,13 @@ impl DecisionCore {
             predictions: PredictionSet::default(),
             radii: RadiusSet::default(),
             observation: Observation::default(),
-            max_speed_mps: cfg.robot.max_speed_mps,
-            robot_radius_m: cfg.robot.radius_m,
-            orca_person_radius_m: cfg.policy.orca_person_radius_m,
-            orca_predicted_steps: cfg.policy.orca_predicted_steps as usize,
-            dt_s,
+            planning: Planning {
+                max_speed_mps: cfg.robot.max_speed_mps,
+                robot_radius_m: cfg.robot.radius_m,
+                person_radius_m: cfg.policy.orca_person_radius_m,
+                predicted_steps: cfg.policy.orca_predicted_steps as usize,
+                dt_s,
+            },
             epoch: 0,
             seq: 0,
         })
@@ -265,7 +331,7 @@ impl DecisionCore {
 
     /// The decision period.
     pub fn dt_s(&self) -> f64 {
-        self.dt_s
+        self.planning.dt_s
     }
 
     /// Applies an operator command.
@@ -342,68 +408,52 @@ impl DecisionCore {
     /// The planner's velocity; an error or a non-finite output is reported as not ok (and the
     /// supervisor stops the robot).
     fn plan(&mut self, robot: RobotState, episode_start: bool) -> (Vector2<f64>, bool) {
-        let v =
-            match &mut self.planner {
-                Planner::Onnx(policy) => {
-                    let mut out = PolicyOutput::default();
-                    match policy.step(
-                        &PolicyInput {
-                            observation: &self.observation,
-                            episode_start,
-                        },
-                        &mut out,
-                    ) {
-                        Ok(()) => Vector2::new(f64::from(out.action[0]), f64::from(out.action[1])),
-                        Err(e) => {
-                            tracing::warn!(error = %e, "policy failed");
-                            return (Vector2::zeros(), false);
-                        }
+        let v = match &mut self.planner {
+            Planner::Onnx(policy) => {
+                let mut out = PolicyOutput::default();
+                match policy.step(
+                    &PolicyInput {
+                        observation: &self.observation,
+                        episode_start,
+                    },
+                    &mut out,
+                ) {
+                    Ok(()) => Vector2::new(f64::from(out.action[0]), f64::from(out.action[1])),
+                    Err(e) => {
+                        tracing::warn!(error = %e, "policy failed");
+                        return (Vector2::zeros(), false);
                     }
                 }
-                Planner::Orca(orca) => {
-                    let (dt, min_radius_m, steps) = (
-                        self.dt_s,
-                        self.orca_person_radius_m,
-                        self.orca_predicted_steps,
-                    );
-                    let agents =
-                        self.predictions
-                            .people
-                            .iter()
-                            .zip(&self.radii.people)
-                            .filter(|(p, _)| p.reported)
-                            .flat_map(move |(p, r)| {
-                                // The constant-velocity prediction's velocity, as the reference baseline
-                                // gives each future slice its velocity.
-                                let vel = (p.future[0] - p.pos) / dt;
-                                let now = Body {
-                                    pos: p.pos,
-                                    vel,
-                                    radius_m: p.radius_m.max(min_radius_m),
-                                };
-                                let ahead = p.future.iter().zip(r.radii_m).take(steps).map(
-                                    move |(f, u)| Body {
-                                        pos: *f,
-                                        vel,
-                                        radius_m: now.radius_m + u.clamp(0.0, 1.0),
-                                    },
-                                );
-                                std::iter::once(now).chain(ahead)
-                            });
-                    let me = Decider {
-                        body: Body {
-                            pos: robot.pos,
-                            vel: robot.vel,
-                            radius_m: self.robot_radius_m,
-                        },
-                        goal: robot.goal,
-                        pref_speed_mps: self.max_speed_mps,
-                        max_speed_mps: self.max_speed_mps,
-                        neighbor_dist_m: 10.0,
-                    };
-                    orca.crowdnav_velocity(&me, agents, &OrcaConfig::default(), self.dt_s)
-                }
-            };
+            }
+            Planner::Orca(orca) => {
+                self.planning
+                    .orca_velocity(orca, &self.predictions, &self.radii, robot)
+            }
+            Planner::Mpc(orca) => {
+                let preferred =
+                    self.planning
+                        .orca_velocity(orca, &self.predictions, &self.radii, robot);
+                let (dt_s, min_radius_m) = (self.planning.dt_s, self.planning.person_radius_m);
+                let people = self
+                    .predictions
+                    .people
+                    .iter()
+                    .filter(|p| p.reported)
+                    .map(move |p| Body {
+                        pos: p.pos,
+                        vel: (p.future[0] - p.pos) / dt_s,
+                        radius_m: p.radius_m.max(min_radius_m),
+                    });
+                let ego = Ego {
+                    pos: robot.pos,
+                    goal: robot.goal,
+                    radius_m: self.planning.robot_radius_m,
+                    max_speed_mps: self.planning.max_speed_mps,
+                    dt_s,
+                };
+                plan_constant_velocity(&ego, people, Some(preferred))
+            }
+        };
         let ok = v.x.is_finite() && v.y.is_finite() && v.norm() < 10.0;
         (if ok { v } else { Vector2::zeros() }, ok)
     }

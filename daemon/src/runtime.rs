@@ -14,7 +14,7 @@ use iceoryx2::prelude::*;
 use sonic_ipc::services::*;
 use sonic_ipc::{self as ipc, Health, NodeId, StageLatency, Svc};
 
-use crate::config::Config;
+use crate::config::{Config, StandIn};
 use crate::nodes::{
     ActuationCore, DecisionCore, PerceptionCore, Planner, PredictionCore, SupervisorCore,
 };
@@ -296,10 +296,14 @@ pub fn prediction(ctx: &Ctx) -> anyhow::Result<()> {
     })
 }
 
-/// Loads the configured planner: the ONNX policy (its dt wins) or ORCA.
+/// Loads the configured planner: the ONNX policy (its dt wins) or the stand-in planner.
 pub fn planner(cfg: &Config) -> anyhow::Result<(Planner, f64)> {
     if cfg.policy.model.is_empty() {
-        return Ok((Planner::Orca(Default::default()), cfg.rates.decision_dt_s));
+        let planner = match cfg.policy.planner {
+            StandIn::Orca => Planner::Orca(Default::default()),
+            StandIn::Mpc => Planner::Mpc(Default::default()),
+        };
+        return Ok((planner, cfg.rates.decision_dt_s));
     }
     let path = PathBuf::from(&cfg.policy.model);
     let policy = sonic_models::policy::OnnxPolicy::load(&path)

@@ -16,7 +16,7 @@ use sonic_sim::lidar::{LaserPose, Lidar, LidarConfig, PersonShape};
 use sonic_sim::metrics::{EpisodeMetrics, EpisodeRecorder};
 use sonic_sim::world::{MAX_HUMANS, World, WorldConfig};
 
-use crate::config::{Config, PolicyConfig};
+use crate::config::{Config, PolicyConfig, StandIn};
 use crate::nodes::{
     ActuationCore, DecisionCore, PerceptionCore, Planner, PredictionCore, SupervisorCore,
     scan_message, secs,
@@ -103,17 +103,18 @@ impl Stack {
     }
 }
 
-/// The embedded defaults' ORCA stack in the default world with its first episode started, and the
-/// decision core of the ONNX policy at `model` with the same goal, to decide on the same inputs
-/// (the ORCA stack drives: its scans are those of a robot crossing the crowd). What the
-/// benchmarks and the allocation test run.
-pub fn orca_with_onnx(model: &Path) -> anyhow::Result<(Stack, SimWorld, DecisionCore)> {
-    let cfg = Config::embedded()?;
+/// The embedded defaults' stack with the stand-in planner `stand_in`, in the default world with
+/// its first episode started, and the decision core of the ONNX policy at `model` with the same
+/// goal, to decide on the same inputs (the stand-in drives: its scans are those of a robot
+/// crossing the crowd). What the benchmarks and the allocation test run.
+pub fn stand_in_with_onnx(
+    stand_in: StandIn,
+    model: &Path,
+) -> anyhow::Result<(Stack, SimWorld, DecisionCore)> {
+    let mut cfg = Config::embedded()?;
+    cfg.policy.model.clear();
+    cfg.policy.planner = stand_in;
     let (planner, dt_s) = crate::runtime::planner(&cfg)?;
-    anyhow::ensure!(
-        matches!(planner, Planner::Orca(_)),
-        "the embedded defaults plan with ORCA"
-    );
     let mut stack = Stack::new(&cfg, planner, dt_s)?;
     let onnx_cfg = Config {
         policy: PolicyConfig {

@@ -10,8 +10,9 @@ use std::path::{Path, PathBuf};
 
 use sonic_models::observation::Observation;
 use sonic_models::policy::{OnnxPolicy, PolicyInput, PolicyOutput};
+use sonicd::config::StandIn;
 use sonicd::nodes::DecisionCore;
-use sonicd::stack::{SimWorld, Stack, orca_with_onnx, step};
+use sonicd::stack::{SimWorld, Stack, stand_in_with_onnx, step};
 
 struct Counting;
 
@@ -94,41 +95,43 @@ fn the_counter_sees_allocations_and_frees() {
 }
 
 #[test]
-fn orca_stack_allocates_nothing_per_tick() {
-    let (mut stack, mut sim, _) = orca_with_onnx(&model_path()).unwrap();
-    for _ in 0..WARM_UP_STEPS {
-        step(&mut stack, &mut sim);
-    }
-    let (mut episodes, mut tracked) = (0, 0);
-    let (n, ()) = counted(|| {
-        for _ in 0..STEPS {
-            episodes += usize::from(step(&mut stack, &mut sim).is_some());
-            tracked += stack.tracks.count as usize;
+fn stand_in_stacks_allocate_nothing_per_tick() {
+    for stand_in in [StandIn::Orca, StandIn::Mpc] {
+        let (mut stack, mut sim, _) = stand_in_with_onnx(stand_in, &model_path()).unwrap();
+        for _ in 0..WARM_UP_STEPS {
+            step(&mut stack, &mut sim);
         }
-    });
-    println!(
-        "ORCA stack, {STEPS} steps ({} control periods, {episodes} episode starts, {:.1} people \
-         tracked per step): {n:?}",
-        STEPS * sim.ticks_per_step() as usize,
-        tracked as f64 / STEPS as f64
-    );
-    assert!(
-        episodes >= 10,
-        "episode ends and starts are in the window: {episodes}"
-    );
-    assert!(
-        tracked >= 5 * STEPS,
-        "the cores are doing real work: {tracked} tracks"
-    );
-    assert_eq!(
-        n,
-        Counts {
-            allocs: 0,
-            bytes: 0,
-            frees: 0
-        },
-        "heap use in {STEPS} steps"
-    );
+        let (mut episodes, mut tracked) = (0, 0);
+        let (n, ()) = counted(|| {
+            for _ in 0..STEPS {
+                episodes += usize::from(step(&mut stack, &mut sim).is_some());
+                tracked += stack.tracks.count as usize;
+            }
+        });
+        println!(
+            "{stand_in:?} stack, {STEPS} steps ({} control periods, {episodes} episode starts, \
+             {:.1} people tracked per step): {n:?}",
+            STEPS * sim.ticks_per_step() as usize,
+            tracked as f64 / STEPS as f64
+        );
+        assert!(
+            episodes >= 10,
+            "{stand_in:?}: episode ends and starts are in the window: {episodes}"
+        );
+        assert!(
+            tracked >= 5 * STEPS,
+            "{stand_in:?}: the cores are doing real work: {tracked} tracks"
+        );
+        assert_eq!(
+            n,
+            Counts {
+                allocs: 0,
+                bytes: 0,
+                frees: 0
+            },
+            "{stand_in:?}: heap use in {STEPS} steps"
+        );
+    }
 }
 
 /// One step of the ORCA stack, whose next episode's goal also goes to `onnx`; returns the
@@ -151,7 +154,7 @@ fn orca_step(
 /// and the two input tensors it takes by value, and frees them before the step returns.
 #[test]
 fn onnx_decision_allocates_only_inside_tract_and_frees_it_all() {
-    let (mut stack, mut sim, mut onnx) = orca_with_onnx(&model_path()).unwrap();
+    let (mut stack, mut sim, mut onnx) = stand_in_with_onnx(StandIn::Orca, &model_path()).unwrap();
     for _ in 0..WARM_UP_STEPS {
         let (odom, now_ns) = orca_step(&mut stack, &mut sim, &mut onnx);
         onnx.step(now_ns, &stack.predictions, &odom);

@@ -18,11 +18,13 @@
 
 use std::collections::VecDeque;
 use std::f64::consts::TAU;
+use std::ops::Index;
 
 use nalgebra::Vector2;
 
+use crate::Body;
 use crate::policy::{OrcaRobot, RobotPolicy};
-use crate::world::{MAX_HUMANS, World};
+use crate::world::World;
 
 /// Steps the planner looks ahead (2.5 s).
 const HORIZON: usize = 10;
@@ -48,8 +50,40 @@ const REACTIVE_CANDIDATES: usize = 8;
 /// velocity.
 const TEACHER_ORCA_PREFERENCE_STEPS: f64 = 2.0;
 
+/// People the planner plans around (the world's humans, or a robot's tracks).
+pub const MAX_PEOPLE: usize = 64;
 /// Humans' positions and radii at one future step.
-type Crowd = heapless::Vec<(Vector2<f64>, f64), MAX_HUMANS>;
+type Crowd = heapless::Vec<(Vector2<f64>, f64), MAX_PEOPLE>;
+/// Steps of a crowd future: the current one and HORIZON + DANGER_WINDOW ahead.
+const FUTURE_STEPS: usize = HORIZON + DANGER_WINDOW + 1;
+
+/// The robot as the planner sees it.
+#[derive(Clone, Copy, Debug)]
+pub struct Ego {
+    /// Position.
+    pub pos: Vector2<f64>,
+    /// Goal.
+    pub goal: Vector2<f64>,
+    /// Radius.
+    pub radius_m: f64,
+    /// Maximum speed.
+    pub max_speed_mps: f64,
+    /// Decision period.
+    pub dt_s: f64,
+}
+
+impl Ego {
+    fn of(world: &World) -> Self {
+        let r = world.robot();
+        Self {
+            pos: r.pos,
+            goal: r.goal,
+            radius_m: r.radius_m,
+            max_speed_mps: r.v_pref_mps,
+            dt_s: world.config().dt_s,
+        }
+    }
+}
 
 /// One candidate plan: a velocity held for `hold` steps, then straight to the goal.
 #[derive(Clone, Copy, Debug)]
@@ -149,19 +183,58 @@ fn candidates(max_speed: f64) -> impl Iterator<Item = Plan> {
     std::iter::once(stop).chain(moves)
 }
 
-/// The visible humans at steps 0..=HORIZON + DANGER_WINDOW, each at its current velocity.
-fn constant_velocity_future(world: &World) -> VecDeque<Crowd> {
-    let dt = world.config().dt_s;
-    (0..=HORIZON + DANGER_WINDOW)
+/// `people` at steps 0..=HORIZON + DANGER_WINDOW, each at its current velocity (the first
+/// `MAX_PEOPLE`).
+fn constant_velocity_future(
+    people: impl Iterator<Item = Body> + Clone,
+    dt_s: f64,
+) -> heapless::Vec<Crowd, FUTURE_STEPS> {
+    (0..FUTURE_STEPS)
         .map(|k| {
-            world
-                .humans()
-                .iter()
-                .filter(|h| h.visible)
-                .map(|h| (h.pos + h.vel * (k as f64 * dt), h.radius_m))
+            people
+                .clone()
+                .take(MAX_PEOPLE)
+                .map(|b| (b.pos + b.vel * (k as f64 * dt_s), b.radius_m))
                 .collect()
         })
         .collect()
+}
+
+/// The constant-velocity planner (no privileged information, no allocation): the best first
+/// velocity for `ego` among the candidate plans, every person in `people` walking on at its
+/// current velocity. `preferred` (ORCA's velocity, say) wins where it is safe and at most
+/// `TEACHER_ORCA_PREFERENCE_STEPS` steps slower to arrive.
+pub fn plan_constant_velocity(
+    ego: &Ego,
+    people: impl Iterator<Item = Body> + Clone,
+    preferred: Option<Vector2<f64>>,
+) -> Vector2<f64> {
+    let crowd = constant_velocity_future(people, ego.dt_s);
+    scored(
+        ego,
+        &crowd,
+        preferred.map(|v| (v, TEACHER_ORCA_PREFERENCE_STEPS)),
+    )
+    .min_by(|a, b| a.0.total_cmp(&b.0))
+    .map_or_else(Vector2::zeros, |(_, plan)| {
+        plan_velocity(plan, 0, ego.pos, ego)
+    })
+}
+
+/// Every candidate plan with its score against `crowd`, in a fixed order: the preferred velocity
+/// held for each of `HOLDS` (its score lowered by the preference), then [`candidates`].
+fn scored<'a>(
+    ego: &'a Ego,
+    crowd: &'a impl Index<usize, Output = Crowd>,
+    preferred: Option<(Vector2<f64>, f64)>,
+) -> impl Iterator<Item = (f64, Plan)> + 'a {
+    let preferred = preferred.into_iter().flat_map(move |(vel, steps)| {
+        HOLDS.map(move |hold| {
+            let plan = Plan { vel, hold };
+            (score(plan, ego, crowd) - steps, plan)
+        })
+    });
+    preferred.chain(candidates(ego.max_speed_mps).map(move |p| (score(p, ego, crowd), p)))
 }
 
 /// Steps `clone` HORIZON + DANGER_WINDOW times with the robot action `action(k)` at step k, and
@@ -177,36 +250,33 @@ fn rollout(clone: &mut World, action: impl Fn(usize) -> Vector2<f64>) -> VecDequ
 }
 
 /// The robot's velocity at step `k` of `plan` from `pos`.
-fn plan_velocity(plan: Plan, k: usize, pos: Vector2<f64>, world: &World) -> Vector2<f64> {
+fn plan_velocity(plan: Plan, k: usize, pos: Vector2<f64>, ego: &Ego) -> Vector2<f64> {
     if k < plan.hold {
         return plan.vel;
     }
-    let r = world.robot();
-    let to_goal = r.goal - pos;
+    let to_goal = ego.goal - pos;
     let dist = to_goal.norm();
     if dist == 0.0 {
         return Vector2::zeros();
     }
-    to_goal * (r.v_pref_mps.min(dist / world.config().dt_s) / dist)
+    to_goal * (ego.max_speed_mps.min(dist / ego.dt_s) / dist)
 }
 
 /// The score of `plan` against the crowd's future (lower is better): a collision within the
 /// horizon scores above every safe plan, later collisions lower; a safe plan scores its estimated
 /// arrival step plus `DANGER_STEPS` per danger step.
-fn score(plan: Plan, world: &World, crowd: &VecDeque<Crowd>) -> f64 {
-    let r = world.robot();
-    let dt = world.config().dt_s;
-    let danger_dist = r.radius_m + DANGER_DIST_PAD;
-    let mut pos = r.pos;
+fn score(plan: Plan, ego: &Ego, crowd: &impl Index<usize, Output = Crowd>) -> f64 {
+    let danger_dist = ego.radius_m + DANGER_DIST_PAD;
+    let mut pos = ego.pos;
     let mut danger = 0.0;
     for k in 1..=HORIZON {
         let prev = pos;
-        pos += plan_velocity(plan, k - 1, pos, world) * dt;
+        pos += plan_velocity(plan, k - 1, pos, ego) * ego.dt_s;
         let collides = crowd[k]
             .iter()
             .zip(&crowd[k - 1])
             .any(|(&(h, hr), &(h0, _))| {
-                let min = r.radius_m + hr + COLLISION_MARGIN_M;
+                let min = ego.radius_m + hr + COLLISION_MARGIN_M;
                 // A respawned human jumps: its mid-step position means nothing.
                 let mid_valid = (h - h0).norm() < 1.0;
                 (pos - h).norm() < min
@@ -215,7 +285,7 @@ fn score(plan: Plan, world: &World, crowd: &VecDeque<Crowd>) -> f64 {
         if collides {
             return 1e6 - k as f64;
         }
-        if (pos - r.goal).norm() < r.radius_m {
+        if (pos - ego.goal).norm() < ego.radius_m {
             return k as f64 + DANGER_STEPS * danger;
         }
         let intrudes = (k + 1..=k + DANGER_WINDOW).any(|m| {
@@ -227,7 +297,9 @@ fn score(plan: Plan, world: &World, crowd: &VecDeque<Crowd>) -> f64 {
             danger += 1.0;
         }
     }
-    HORIZON as f64 + (pos - r.goal).norm() / (r.v_pref_mps * dt) + DANGER_STEPS * danger
+    HORIZON as f64
+        + (pos - ego.goal).norm() / (ego.max_speed_mps * ego.dt_s)
+        + DANGER_STEPS * danger
 }
 
 impl RobotPolicy for OracleRobot {
@@ -245,64 +317,53 @@ impl RobotPolicy for OracleRobot {
     }
 
     fn act(&mut self, world: &World) -> Vector2<f64> {
-        let extrapolated;
-        let crowd = match self.foresight {
-            Foresight::True => {
-                self.crowd_future(world);
-                let Some((_, _, crowd)) = &self.cache else {
-                    return Vector2::zeros();
-                };
-                crowd
-            }
-            Foresight::ConstantVelocity => {
-                extrapolated = constant_velocity_future(world);
-                &extrapolated
-            }
-        };
-        let mut scored: Vec<(f64, Plan)> = Vec::new();
-        if self.orca_preference_steps > 0.0 {
-            let vel = self.orca.act(world);
-            scored.extend(HOLDS.map(|hold| {
-                let plan = Plan { vel, hold };
-                (score(plan, world, crowd) - self.orca_preference_steps, plan)
-            }));
+        let ego = Ego::of(world);
+        let preferred = (self.orca_preference_steps > 0.0)
+            .then(|| (self.orca.act(world), self.orca_preference_steps));
+        if self.foresight == Foresight::ConstantVelocity {
+            let visible = world
+                .humans()
+                .iter()
+                .filter(|h| h.visible)
+                .map(|h| h.body());
+            return plan_constant_velocity(&ego, visible, preferred.map(|(v, _)| v));
         }
-        scored.extend(candidates(world.robot().v_pref_mps).map(|p| (score(p, world, crowd), p)));
+        self.crowd_future(world);
+        let Some((_, _, crowd)) = &self.cache else {
+            return Vector2::zeros();
+        };
+        let mut ranked: Vec<(f64, Plan)> = scored(&ego, crowd, preferred).collect();
         // Stable sort: ties keep the candidate order, so the choice is deterministic.
-        scored.sort_by(|a, b| a.0.total_cmp(&b.0));
-        if world.config().visible_robot && self.foresight == Foresight::True {
+        ranked.sort_by(|a, b| a.0.total_cmp(&b.0));
+        let mut best = ranked.first().copied();
+        if world.config().visible_robot {
             // Humans react to the robot: score the best plans on the crowd that reacts to each.
-            let best = scored
+            best = ranked
                 .iter()
                 .take(REACTIVE_CANDIDATES)
                 .map(|&(_, plan)| {
                     let mut clone = world.without_futures();
-                    let start = clone.robot().pos;
-                    let path = robot_path(plan, start, world);
+                    let path = robot_path(plan, &ego);
                     let crowd = rollout(&mut clone, |k| {
                         path.get(k).copied().unwrap_or_else(Vector2::zeros)
                     });
-                    (score(plan, world, &crowd), plan)
+                    (score(plan, &ego, &crowd), plan)
                 })
                 .min_by(|a, b| a.0.total_cmp(&b.0));
-            if let Some((_, plan)) = best {
-                return plan_velocity(plan, 0, world.robot().pos, world);
-            }
         }
-        scored.first().map_or_else(Vector2::zeros, |&(_, plan)| {
-            plan_velocity(plan, 0, world.robot().pos, world)
+        best.map_or_else(Vector2::zeros, |(_, plan)| {
+            plan_velocity(plan, 0, ego.pos, &ego)
         })
     }
 }
 
-/// The velocities `plan` applies at steps 0..HORIZON from `start`.
-fn robot_path(plan: Plan, start: Vector2<f64>, world: &World) -> Vec<Vector2<f64>> {
-    let dt = world.config().dt_s;
-    let mut pos = start;
+/// The velocities `plan` applies at steps 0..HORIZON from `ego`'s position.
+fn robot_path(plan: Plan, ego: &Ego) -> Vec<Vector2<f64>> {
+    let mut pos = ego.pos;
     (0..HORIZON)
         .map(|k| {
-            let v = plan_velocity(plan, k, pos, world);
-            pos += v * dt;
+            let v = plan_velocity(plan, k, pos, ego);
+            pos += v * ego.dt_s;
             v
         })
         .collect()
@@ -367,7 +428,10 @@ mod tests {
         for (name, oracle) in [
             ("planner", OracleRobot::default()),
             ("teacher", OracleRobot::teacher()),
-            ("constant-velocity teacher", OracleRobot::constant_velocity_teacher()),
+            (
+                "constant-velocity teacher",
+                OracleRobot::constant_velocity_teacher(),
+            ),
         ] {
             for visible in [false, true] {
                 let (event, gap) = head_on(&mut oracle.clone(), visible);
@@ -388,7 +452,7 @@ mod tests {
         );
         let world = World::new(&WorldConfig::default()).unwrap();
         let plan = candidates(world.robot().v_pref_mps).nth(1).unwrap();
-        let path = robot_path(plan, world.robot().pos, &world);
+        let path = robot_path(plan, &Ego::of(&world));
         assert_eq!(path.len(), HORIZON);
         assert!(
             path.iter()

@@ -232,23 +232,24 @@ fn train(trainer: &mut Trainer, out: &Path) -> anyhow::Result<()> {
             "R {:.2} C {:.3} lam {:.3} SR {:.2} CR {:.2} | {:.0} steps/s",
             row.reward, row.cost, row.lambda, row.sr, row.cr, row.steps_per_s
         ));
+        if !std::io::stderr().is_terminal() {
+            // The bar is hidden without a terminal (nohup, systemd): one line per update instead.
+            eprintln!(
+                "update {} steps {} wall {:.0} s | R {:.2} C {:.3} lam {:.3} SR {:.2} CR {:.2} | imitation {:.4} | {:.0} steps/s",
+                row.update,
+                row.steps,
+                row.wall_s,
+                row.reward,
+                row.cost,
+                row.lambda,
+                row.sr,
+                row.cr,
+                row.imitation_loss,
+                row.steps_per_s
+            );
+        }
         if row.update % cfg.checkpoint_every == 0 || row.update == total {
             checkpoint(trainer, out)?;
-            if !std::io::stderr().is_terminal() {
-                // The bar is hidden without a terminal (nohup): log the checkpoint instead.
-                eprintln!(
-                    "update {} steps {} wall {:.0} s | R {:.2} C {:.3} lam {:.3} SR {:.2} CR {:.2} | {:.0} steps/s",
-                    row.update,
-                    row.steps,
-                    row.wall_s,
-                    row.reward,
-                    row.cost,
-                    row.lambda,
-                    row.sr,
-                    row.cr,
-                    row.steps_per_s
-                );
-            }
         }
     }
     bar.finish();

@@ -116,8 +116,13 @@ fn policy_factory(name: &str) -> Result<PolicyFactory, ConfigError> {
             }
         }));
     }
-    baseline(name)
-        .ok_or_else(|| ConfigError::new("policy", name, "one of orca, sf, straight, oracle, cv-teacher"))?;
+    baseline(name).ok_or_else(|| {
+        ConfigError::new(
+            "policy",
+            name,
+            "one of orca, sf, straight, oracle, cv-teacher",
+        )
+    })?;
     let name = name.to_owned();
     // Checked just above, so every later call succeeds.
     Ok(Box::new(move || {
