@@ -14,7 +14,9 @@ use common::{SONICD, metrics_line, pipeline_processes, private_ipc, spawn_sim, t
 use sonic_ipc::NodeId;
 use sonicd::config::Config;
 use sonicd::record::node::{RUN_METADATA, RunInfo};
-use sonicd::record::{Kind, LoggedMessage, Recorder, RecorderConfig, read_log, read_metadata};
+use sonicd::record::{
+    Kind, LoggedMessage, RAW_ENCODING, Recorder, RecorderConfig, read_log, read_metadata,
+};
 
 /// `sonicd ARGS` on the private iceoryx2 of `ipc`, to the end.
 fn sonicd(ipc: &Path, args: &[&str]) -> Output {
@@ -303,6 +305,53 @@ fn replay_is_bit_identical_and_diverges_under_another_speed_limit() {
         "{out}"
     );
     remove(&["rec-replay"]);
+}
+
+/// A recording written before the codec was derived from the field lists (sonicd at d383bb1, the
+/// hand-written encoder: `sonicd --sim --episodes 1 --record run.mcap`, cut at 50,000 bytes and
+/// completed by `sonicd recover`): every raw message decodes and encodes again to the recorded
+/// bytes, every schema text is the one written now, and its replay is bit-identical.
+#[test]
+fn a_recording_of_the_hand_written_codec_reads_back_byte_for_byte() {
+    let log = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/data/sim-d383bb1.mcap");
+    let bytes = std::fs::read(&log).unwrap();
+    let mut seen = BTreeMap::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        if m.channel.message_encoding != RAW_ENCODING {
+            continue;
+        }
+        let kind = Kind::from_topic(&m.channel.topic).unwrap();
+        let schema = m.channel.schema.as_ref().unwrap();
+        assert_eq!(schema.name, kind.type_name());
+        assert_eq!(
+            String::from_utf8_lossy(&schema.data),
+            kind.layout(),
+            "{kind:?}"
+        );
+        let decoded = LoggedMessage::decode(kind, &m.data).unwrap();
+        let mut again = Vec::new();
+        decoded.encode(&mut again);
+        assert_eq!(again, &m.data[..], "{kind:?} #{}", m.sequence);
+        // How many, and how many with entries in their counted array.
+        let entries = match &decoded {
+            LoggedMessage::Scan(s) => s.count,
+            LoggedMessage::Detections(d) => d.count,
+            LoggedMessage::Tracks(t) => t.count,
+            LoggedMessage::Predictions(p) => p.count,
+            LoggedMessage::Health(h) => h.stage_count,
+            _ => 1,
+        };
+        let tally: &mut [u32; 2] = seen.entry(kind.topic()).or_default();
+        tally[0] += 1;
+        tally[1] += u32::from(entries > 0);
+    }
+    assert_eq!(seen.len(), Kind::ALL.len(), "{seen:?}");
+    assert!(seen.values().all(|[_, full]| *full > 0), "{seen:?}");
+
+    let (code, out) = replay(&log, &[]);
+    assert_eq!(code, Some(0), "{out}");
+    assert!(out.contains("bit-identical"), "{out}");
 }
 
 /// Waits for `child` to exit, at most `limit`.
