@@ -93,10 +93,6 @@ impl PerceptionCore {
         dets: &mut ipc::Detections,
         tracks: &mut ipc::Tracks,
     ) {
-        if scan.header.epoch != self.epoch {
-            self.epoch = scan.header.epoch;
-            self.tracker.reset();
-        }
         self.scan.stamp_s = secs(scan.header.stamp_ns);
         self.scan.points.clear();
         for p in scan.points() {
@@ -112,9 +108,43 @@ impl PerceptionCore {
         };
         self.detector.step(&self.scan, &mut self.laser);
         self.laser.transform(&laser_pose, &mut self.world);
+        self.track(&scan.header, dets, tracks);
+    }
+
+    /// The tracker on `people` (world frame) instead of the detector's output, for the scan of
+    /// `scan_header`: a perfect detector (the `true-detections` ablation of `sonic-ablate`).
+    pub fn step_on_detections(
+        &mut self,
+        scan_header: &ipc::Header,
+        people: impl IntoIterator<Item = Vector2<f64>>,
+        dets: &mut ipc::Detections,
+        tracks: &mut ipc::Tracks,
+    ) {
+        self.world.stamp_s = secs(scan_header.stamp_ns);
+        self.world.detections.clear();
+        for pos in people {
+            let _ = self.world.detections.push(sonic_models::detect::Detection {
+                pos,
+                confidence: 1.0,
+            });
+        }
+        self.track(scan_header, dets, tracks);
+    }
+
+    /// The tracker on the world-frame detections of the scan of `scan_header`; both as messages.
+    fn track(
+        &mut self,
+        scan_header: &ipc::Header,
+        dets: &mut ipc::Detections,
+        tracks: &mut ipc::Tracks,
+    ) {
+        if scan_header.epoch != self.epoch {
+            self.epoch = scan_header.epoch;
+            self.tracker.reset();
+        }
         self.tracker.step(&self.world, &mut self.tracks);
         self.seq += 1;
-        let header = derived(&scan.header, self.seq, scan.header.stamp_ns);
+        let header = derived(scan_header, self.seq, scan_header.stamp_ns);
         dets.header = header;
         dets.count = self.world.detections.len().min(ipc::MAX_PEOPLE) as u32;
         for (d, w) in dets.items.iter_mut().zip(&self.world.detections) {

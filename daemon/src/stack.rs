@@ -14,13 +14,34 @@ use sonic_models::actuation::{ActuatorConfig, forward_kinematics};
 use sonic_sim::eval::episode_seed;
 use sonic_sim::lidar::{LaserPose, Lidar, LidarConfig, PersonShape};
 use sonic_sim::metrics::{EpisodeMetrics, EpisodeRecorder};
-use sonic_sim::world::{MAX_HUMANS, World, WorldConfig};
+use sonic_sim::world::{Human, MAX_HUMANS, World, WorldConfig};
 
 use crate::config::{Config, PolicyConfig};
 use crate::nodes::{
     ActuationCore, DecisionCore, PerceptionCore, Planner, PredictionCore, SupervisorCore,
     scan_message, secs,
 };
+
+/// Where the decision's view of the people comes from. `sonic-ablate` puts the simulator's truth
+/// in place of one perception stage after another, to attribute what each costs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Perception {
+    /// The simulated LiDAR through the detector and the tracker: what `sonicd --sim` runs.
+    Lidar,
+    /// The tracker on the true centres of the people in the LiDAR's range: a perfect detector.
+    TrueDetections,
+    /// The true position, velocity, radius and identity of the people in sensor range (those
+    /// `sonic-eval`'s planners see) as the tracks: a perfect detector and tracker.
+    TrueTracks,
+}
+
+/// The simulator's truth about the people, for the ablations of [`Perception`].
+pub struct Truth<'a> {
+    /// Every human, as it is.
+    pub humans: &'a [Human],
+    /// How far the LiDAR sees: a perfect detector finds every person within it.
+    pub lidar_range_m: f64,
+}
 
 /// Every core and every message between them (the big ones boxed once, at construction).
 pub struct Stack {
@@ -75,10 +96,58 @@ impl Stack {
 
     /// The perception core on a scan with the odometry of its time.
     pub fn perceive(&mut self, scan: &ipc::Scan, odom: &ipc::Odometry) {
+        let truth = Truth {
+            humans: &[],
+            lidar_range_m: 0.0,
+        };
+        self.perceive_as(Perception::Lidar, scan, odom, &truth);
+    }
+
+    /// [`Self::perceive`] with the people seen as `perception` says: by the detector and the
+    /// tracker, or from `truth`, the simulator's.
+    pub fn perceive_as(
+        &mut self,
+        perception: Perception,
+        scan: &ipc::Scan,
+        odom: &ipc::Odometry,
+        truth: &Truth,
+    ) {
         self.supervisor.on_scan(scan);
         self.supervisor.on_odom(odom);
-        self.perception
-            .step(scan, odom, &mut self.detections, &mut self.tracks);
+        match perception {
+            Perception::Lidar => {
+                self.perception
+                    .step(scan, odom, &mut self.detections, &mut self.tracks);
+            }
+            Perception::TrueDetections | Perception::TrueTracks => {
+                let robot = Vector2::new(f64::from(odom.pos_m[0]), f64::from(odom.pos_m[1]));
+                let in_range = truth.humans.iter().filter(|h| {
+                    (h.pos - robot).norm() - h.radius_m <= truth.lidar_range_m
+                });
+                self.perception.step_on_detections(
+                    &scan.header,
+                    in_range.map(|h| h.pos),
+                    &mut self.detections,
+                    &mut self.tracks,
+                );
+            }
+        }
+        if perception == Perception::TrueTracks {
+            let seen = truth.humans.iter().filter(|h| h.visible);
+            self.tracks.count = 0;
+            for (t, h) in self.tracks.items.iter_mut().zip(seen) {
+                *t = ipc::Track {
+                    id: u64::from(h.person_id),
+                    pos_m: [h.pos.x as f32, h.pos.y as f32],
+                    vel_mps: [h.vel.x as f32, h.vel.y as f32],
+                    radius_m: h.radius_m as f32,
+                    observed: 1,
+                    reported: 1,
+                    reserved: 0,
+                };
+                self.tracks.count += 1;
+            }
+        }
         self.supervisor.on_tracks(&self.tracks);
     }
 
@@ -278,9 +347,18 @@ impl SimWorld {
 
     /// [`Self::laser_scan`] as the `sonic/scan` message.
     pub fn scan(&mut self) -> &ipc::Scan {
+        self.scan_and_truth().0
+    }
+
+    /// [`Self::scan`] and the truth about the people it sees.
+    pub fn scan_and_truth(&mut self) -> (&ipc::Scan, Truth<'_>) {
         let (header, _) = self.laser_scan();
         scan_message(header, &self.sim_scan, &mut self.scan);
-        &self.scan
+        let truth = Truth {
+            humans: self.world.humans(),
+            lidar_range_m: self.lidar.config().range_max_m,
+        };
+        (&self.scan, truth)
     }
 
     /// One control period of the base under `cmd`.
@@ -314,8 +392,20 @@ impl SimWorld {
 /// periods. Starts the next episode after one ends and returns the ended one's metrics (the first
 /// episode is started by [`start_episode`]).
 pub fn step(stack: &mut Stack, sim: &mut SimWorld) -> Option<EpisodeMetrics> {
+    step_as(Perception::Lidar, stack, sim)
+}
+
+/// [`step`] with the people perceived as `perception` says.
+pub fn step_as(
+    perception: Perception,
+    stack: &mut Stack,
+    sim: &mut SimWorld,
+) -> Option<EpisodeMetrics> {
     let odom = sim.odom();
-    stack.scan(sim.scan(), &odom);
+    let (scan, truth) = sim.scan_and_truth();
+    stack.perceive_as(perception, scan, &odom, &truth);
+    stack.predict();
+    stack.decide(scan.header.stamp_ns, &odom);
     for _ in 0..sim.ticks_per_step() {
         let odom = sim.odom();
         let cmd = stack.control(sim.now_ns(), &odom);
