@@ -1,7 +1,8 @@
 //! Fuzzes the log reader: arbitrary bytes as a log file, read as `sonicd replay` reads it (the
 //! run metadata, then every raw message) and copied as `sonicd recover` copies it. It must never
 //! panic or abort; every error must be one line. Seed it with real recordings
-//! (`sonicd --sim --episodes 1 --record corpus/log_reader/run.mcap`).
+//! (`sonicd --sim --episodes 1 --record corpus/seeds/run.mcap`; docs/recorder.md lists the seeds
+//! and the figures of a run). `TMPDIR=/dev/shm` keeps the per-input files off the disk.
 #![no_main]
 
 use libfuzzer_sys::fuzz_target;
