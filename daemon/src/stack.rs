@@ -121,9 +121,10 @@ impl Stack {
             }
             Perception::TrueDetections | Perception::TrueTracks => {
                 let robot = Vector2::new(f64::from(odom.pos_m[0]), f64::from(odom.pos_m[1]));
-                let in_range = truth.humans.iter().filter(|h| {
-                    (h.pos - robot).norm() - h.radius_m <= truth.lidar_range_m
-                });
+                let in_range = truth
+                    .humans
+                    .iter()
+                    .filter(|h| (h.pos - robot).norm() - h.radius_m <= truth.lidar_range_m);
                 self.perception.step_on_detections(
                     &scan.header,
                     in_range.map(|h| h.pos),

@@ -304,7 +304,8 @@ macro_rules! packed {
         entries_of(|m: &Self| &m.$f, &format!("{}{}", $prefix, stringify!($f)), $out);
     };
     (@entries $out:ident $prefix:ident $count:ident $items:ident) => {
-        counted_entries(|m: &Self| &m.$items, &$prefix, [stringify!($count), stringify!($items)], $out);
+        let names = [stringify!($count), stringify!($items)];
+        counted_entries(|m: &Self| &m.$items, &$prefix, names, $out);
     };
 }
 
@@ -504,8 +505,8 @@ impl Kind {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use sonic_ipc::MAX_PEOPLE;
     use iceoryx2::prelude::ZeroCopySend;
+    use sonic_ipc::MAX_PEOPLE;
 
     /// The schema names must be the iceoryx2 type names, so that both change together.
     #[test]
