@@ -4,6 +4,8 @@
 //!
 //! * [`config`]: every hyper-parameter, the paper's values and our tuned defaults, the variants;
 //! * [`net`]: the network of E in burn;
+//! * [`fastnet`]: the same network's forward and backward written for the CPU (the learner);
+//! * [`learn`]: one gradient step's loss and gradients, by [`fastnet`] or by burn's autodiff;
 //! * [`ppo`]: GAE, the combined advantage, the Lagrange multiplier, Adam, the global-norm clip;
 //! * [`trainer`]: vectorised envs, rollouts, PPO epochs, checkpoints and resume;
 //! * [`export`]: the actor as ONNX with metadata;
@@ -11,6 +13,8 @@
 
 pub mod config;
 pub mod export;
+pub mod fastnet;
+pub mod learn;
 pub mod net;
 pub mod plot;
 pub mod ppo;

@@ -8,6 +8,8 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
+use sonic_train::fastnet;
+use sonic_train::learn::Learner;
 use sonic_train::net::NetConfig;
 use sonic_train::plot::{read_reference_curve, write_csv, write_png};
 use sonic_train::{TrainConfig, Trainer, Variant, export_policy};
@@ -77,14 +79,22 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
-    /// Measure training throughput (env steps/s, updates/min, simulation/learning split).
+    /// Measure training throughput (env steps/s, updates/min, the sim / act / learn split, the
+    /// learn phase's GFLOP/s beside this machine's single-thread sgemm), each learner in turn on
+    /// the same schedule so that the comparison sees the same load.
     Bench {
-        /// Updates per preset (after one warm-up update).
+        /// Updates per measurement (after one warm-up update).
         #[arg(long, default_value_t = 3)]
         updates: u64,
-        /// Presets to measure.
+        /// Network presets to measure.
         #[arg(long, default_value = "compact,paper")]
         presets: String,
+        /// Schedules: tuned (the defaults) and paper (`--paper`'s PPO settings, F.1).
+        #[arg(long, default_value = "tuned,paper")]
+        schedules: String,
+        /// Learners: burn (autodiff, one thread: before issue 11) and fast (crate::fastnet).
+        #[arg(long, default_value = "burn,fast")]
+        learners: String,
     },
 }
 
@@ -154,7 +164,12 @@ fn main() -> anyhow::Result<()> {
             println!("wrote {}", out.display());
             Ok(())
         }
-        Command::Bench { updates, presets } => bench(updates, &presets),
+        Command::Bench {
+            updates,
+            presets,
+            schedules,
+            learners,
+        } => bench(updates, &presets, &schedules, &learners),
     }
 }
 
@@ -261,41 +276,97 @@ fn checkpoint(trainer: &Trainer, out: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn bench(updates: u64, presets: &str) -> anyhow::Result<()> {
+/// Seconds each sgemm shape of the bench runs.
+const SGEMM_S: f64 = 1.0;
+
+fn bench(updates: u64, presets: &str, schedules: &str, learners: &str) -> anyhow::Result<()> {
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     println!(
-        "| preset | params (actor-critic + cost critic) | env steps/s | updates/min | sim s/update | act s/update | learn s/update |"
+        "{} cores, load average before: {}",
+        std::thread::available_parallelism().map_or(0, |n| n.get()),
+        load.split_whitespace()
+            .take(3)
+            .collect::<Vec<_>>()
+            .join(" ")
     );
-    println!("|---|---|---|---|---|---|---|");
+    let learners = learners
+        .split(',')
+        .map(|l| Learner::from_name(l).with_context(|| format!("unknown learner {l:?}")))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let mut ceilings = Vec::new();
+    println!("\n| sgemm, one thread | GFLOP/s |\n|---|---|");
     for p in presets.split(',') {
-        let cfg = TrainConfig {
-            net: NetConfig::preset(p).with_context(|| format!("unknown preset {p:?}"))?,
-            preset: p.to_owned(),
-            total_steps: u64::MAX / 2,
-            ..TrainConfig::default()
-        };
-        let mut t = Trainer::new(&cfg)?;
-        t.update()?;
-        let start = Instant::now();
-        let (mut sim, mut act, mut learn) = (0.0, 0.0, 0.0);
-        for _ in 0..updates {
-            let r = t.update()?;
-            sim += r.sim_s;
-            act += r.act_s;
-            learn += r.learn_s;
-        }
-        let secs = start.elapsed().as_secs_f64();
-        let steps = (updates * cfg.steps_per_update()) as f64;
-        let n = updates.max(1) as f64;
-        let params: usize = t.actor_params().iter().map(Vec::len).sum::<usize>()
-            + t.cost_params().iter().map(Vec::len).sum::<usize>();
+        let net = NetConfig::preset(p).with_context(|| format!("unknown preset {p:?}"))?;
+        // A per-human layer over a mini-batch's humans, the GRU's step, a large square.
+        let d = net.embed2;
+        let human = fastnet::gemm_gflops(10_240, d, d, SGEMM_S);
+        let gru = fastnet::gemm_gflops(16, 3 * net.gru, net.gru, SGEMM_S);
+        println!("| {p}: [10240 x {d}] x [{d} x {d}] | {human:.1} |");
         println!(
-            "| {p} | {params} | {:.0} | {:.2} | {:.2} | {:.2} | {:.2} |",
-            steps / secs,
-            60.0 * n / secs,
-            sim / n,
-            act / n,
-            learn / n
+            "| {p}: [16 x {g}] x [{g} x {g3}] | {gru:.1} |",
+            g = net.gru,
+            g3 = 3 * net.gru
         );
+        ceilings.push((p, human));
     }
+    println!(
+        "| [1024 x 1024] x [1024 x 1024] | {:.1} |",
+        fastnet::gemm_gflops(1024, 1024, 1024, SGEMM_S)
+    );
+    println!(
+        "\n| schedule | preset | learner | env steps/s | updates/min | sim s/update | act s/update | learn s/update | learn GFLOP/s | sgemm ceiling | speed-up |"
+    );
+    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    for schedule in schedules.split(',') {
+        for &(p, ceiling) in &ceilings {
+            let base = match schedule {
+                "tuned" => TrainConfig::default(),
+                "paper" => TrainConfig::paper(),
+                _ => bail!("unknown schedule {schedule:?} (expected tuned or paper)"),
+            };
+            let cfg = TrainConfig {
+                net: NetConfig::preset(p).with_context(|| format!("unknown preset {p:?}"))?,
+                preset: p.to_owned(),
+                total_steps: u64::MAX / 2,
+                ..base
+            };
+            let mut first_rate = None;
+            for &learner in &learners {
+                let mut t = Trainer::new(&cfg)?;
+                t.set_learner(learner);
+                t.update()?;
+                let start = Instant::now();
+                let (mut sim, mut act, mut learn, mut gflop) = (0.0, 0.0, 0.0, 0.0);
+                for _ in 0..updates {
+                    let r = t.update()?;
+                    sim += r.sim_s;
+                    act += r.act_s;
+                    learn += r.learn_s;
+                    gflop += r.learn_gflop;
+                }
+                let secs = start.elapsed().as_secs_f64();
+                let rate = (updates * cfg.steps_per_update()) as f64 / secs;
+                let n = updates.max(1) as f64;
+                let first = *first_rate.get_or_insert(rate);
+                println!(
+                    "| {schedule} | {p} | {learner:?} | {rate:.0} | {:.2} | {:.2} | {:.2} | {:.2} | {:.1} | {ceiling:.1} | {:.2}x |",
+                    60.0 * n / secs,
+                    sim / n,
+                    act / n,
+                    learn / n,
+                    gflop / learn.max(1e-9),
+                    rate / first
+                );
+            }
+        }
+    }
+    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    println!(
+        "\nload average after: {}",
+        load.split_whitespace()
+            .take(3)
+            .collect::<Vec<_>>()
+            .join(" ")
+    );
     Ok(())
 }

@@ -27,6 +27,8 @@ use sonic_sim::sonic_env::{EnvError, SonicEnv};
 use sonic_sim::world::Event;
 
 use crate::config::{ConfigError, TrainConfig, Variant};
+use crate::fastnet;
+use crate::learn::{self, Learner, LossCoefs, MiniBatch};
 use crate::net::{self, ActorCritic, CostCritic};
 use crate::ppo::{self, Adam, Lagrange};
 
@@ -199,6 +201,10 @@ pub struct CurveRow {
     pub act_s: f64,
     /// Seconds of learning (GAE and PPO epochs).
     pub learn_s: f64,
+    /// Flops of the PPO epochs' forward and backward passes, in units of 1e9
+    /// ([`fastnet::learn_flops`]).
+    #[serde(default)]
+    pub learn_gflop: f64,
     /// Mean [policy, value, cost value] loss of the first PPO epoch of this update.
     #[serde(default)]
     pub first_epoch: [f64; 3],
@@ -268,6 +274,7 @@ pub struct Trainer {
     curves: Vec<CurveRow>,
     started: Instant,
     wall_offset_s: f64,
+    learner: Learner,
 }
 
 /// The checkpoint's metadata file in a run directory (the weights are in `weights.bin`).
@@ -344,12 +351,19 @@ impl Trainer {
             curves: Vec::new(),
             started: Instant::now(),
             wall_offset_s: 0.0,
+            learner: Learner::default(),
         })
     }
 
     /// The configuration in force (with the variant's perception settings applied).
     pub fn config(&self) -> &TrainConfig {
         &self.cfg
+    }
+
+    /// Chooses the implementation of the gradients and the rollout's inference (the bench
+    /// compares them; a run's results are those of one learner throughout).
+    pub fn set_learner(&mut self, learner: Learner) {
+        self.learner = learner;
     }
 
     /// Changes the run's length (a resumed run may be extended).
@@ -492,6 +506,9 @@ impl Trainer {
         row.first_epoch = [first_epoch[0], first_epoch[1], first_epoch[2]];
         row.last_epoch = [last_epoch[0], last_epoch[1], last_epoch[2]];
         row.imitation_fit = [first_epoch[3], last_epoch[3]];
+        row.learn_gflop = self.cfg.ppo.epochs as f64
+            * fastnet::learn_flops(&self.cfg.net, &rollout.obs, self.learner == Learner::Burn)
+            / 1e9;
         self.curves.push(row.clone());
         Ok(row)
     }
@@ -530,6 +547,7 @@ impl Trainer {
             sim_s,
             act_s,
             learn_s,
+            learn_gflop: 0.0,
             first_epoch: [0.0; 3],
             last_epoch: [0.0; 3],
             imitation_fit: [0.0; 2],
@@ -543,6 +561,28 @@ impl Trainer {
         hidden: &[f32],
         masks: &[f32],
     ) -> (Vec<[f64; 2]>, Vec<f64>, Vec<f64>, Vec<f32>) {
+        let b = obs.len();
+        let cfg = &self.cfg.net;
+        let (mean, values, cvalues, h_next) = match self.learner {
+            Learner::Fast => {
+                fastnet::act(&self.ac_params, &self.cost_params, cfg, obs, hidden, masks)
+            }
+            Learner::Burn => self.burn_act(obs, hidden, masks),
+        };
+        let means = (0..b)
+            .map(|i| [f64::from(mean[2 * i]), f64::from(mean[2 * i + 1])])
+            .collect();
+        let widen = |v: Vec<f32>| v.into_iter().map(f64::from).collect();
+        (means, widen(values), widen(cvalues), h_next)
+    }
+
+    /// [`Self::act_batch`] by burn: (means, values, cost values, next states) as f32.
+    fn burn_act(
+        &self,
+        obs: &[[f32; OBS_LEN]],
+        hidden: &[f32],
+        masks: &[f32],
+    ) -> (Vec<f32>, Vec<f32>, Vec<f32>, Vec<f32>) {
         let b = obs.len();
         let ac = self.ac.valid();
         let cost = self.cost.valid();
@@ -561,13 +601,12 @@ impl Trainer {
         let hc = cost.trunk.gru(cfg, xc, h);
         let cv = cost.value(hc);
         let to_vec = |t: Tensor<2>| t.into_data().try_to_vec::<f32>().unwrap_or_default();
-        let mean = to_vec(heads.mean);
-        let means = (0..b)
-            .map(|i| [f64::from(mean[2 * i]), f64::from(mean[2 * i + 1])])
-            .collect();
-        let values = to_vec(heads.value).into_iter().map(f64::from).collect();
-        let cvalues = to_vec(cv).into_iter().map(f64::from).collect();
-        (means, values, cvalues, to_vec(h_next))
+        (
+            to_vec(heads.mean),
+            to_vec(heads.value),
+            to_vec(cv),
+            to_vec(h_next),
+        )
     }
 
     fn rollout(&mut self) -> (Rollout, Vec<[f32; OBS_LEN]>, f64, f64) {
@@ -668,122 +707,105 @@ impl Trainer {
         let per = e / p.minibatches;
         let g = net_cfg.gru;
         let mut sums = [0.0f64; 6];
-        let imitation = self.cfg.imitation.weight(self.steps) as f32;
+        let coefs = LossCoefs {
+            clip: p.clip as f32,
+            value_coef: p.value_coef as f32,
+            cost_value_coef: p.cost_value_coef as f32,
+            action_std: p.action_std as f32,
+            imitation: self.cfg.imitation.weight(self.steps) as f32,
+        };
         let mut count = 0.0f64;
         let mut order: Vec<usize> = (0..e).collect();
-        let dev = self.device.clone();
-        let std = p.action_std as f32;
         let mut epoch_means = Vec::with_capacity(p.epochs);
         for _ in 0..p.epochs {
             let mut epoch = [0.0f64; 4];
             order.shuffle(&mut self.rng);
             for mb in order.chunks(per) {
-                let b = mb.len();
                 let idx: Vec<usize> = (0..t_len)
                     .flat_map(|t| mb.iter().map(move |&env| t * e + env))
                     .collect();
-                let pick_f32 = |v: &[f64]| idx.iter().map(|&i| v[i] as f32).collect::<Vec<_>>();
-                let obs_rows: Vec<[f32; OBS_LEN]> = idx.iter().map(|&i| ro.obs[i]).collect();
-                let obs = net::obs_tensor(&obs_rows, &dev);
-                let h0: Vec<f32> = mb
-                    .iter()
-                    .flat_map(|&env| ro.h0[env * g..(env + 1) * g].iter().copied())
-                    .collect();
-                let h0 = Tensor::<2>::from_data(TensorData::new(h0, [b, g]), &dev);
-                let masks: Vec<f32> = idx.iter().map(|&i| ro.masks[i]).collect();
-                let masks = Tensor::<2>::from_data(TensorData::new(masks, [idx.len(), 1]), &dev);
+                let f32s = |v: &[f64]| idx.iter().map(|&i| v[i] as f32).collect::<Vec<_>>();
                 let pairs = |v: &[[f64; 2]]| {
-                    let flat = idx
-                        .iter()
-                        .flat_map(|&i| [v[i][0] as f32, v[i][1] as f32])
-                        .collect::<Vec<f32>>();
-                    Tensor::<2>::from_data(TensorData::new(flat, [idx.len(), 2]), &dev)
+                    idx.iter()
+                        .map(|&i| [v[i][0] as f32, v[i][1] as f32])
+                        .collect::<Vec<_>>()
                 };
-                let actions = pairs(&ro.actions);
-                let col =
-                    |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [idx.len()]), &dev);
-                let old_logp = col(pick_f32(&ro.logp));
-                let old_v = col(pick_f32(&ro.values));
-                let adv_t = col(pick_f32(adv));
-                let ret_t = col(pick_f32(ret_r));
-                let ret_ct = col(pick_f32(ret_c));
-
-                let (outs, _) =
-                    self.ac
-                        .trunk
-                        .sequence(&net_cfg, obs.clone(), h0.clone(), masks.clone(), t_len);
-                let heads = self.ac.heads(outs);
-                let z = (actions - heads.mean.clone()) / std;
-                let logp: Tensor<1> = (z.clone() * z).sum_dim(1).reshape([idx.len()]) * (-0.5)
-                    - 2.0 * (std.ln() + 0.5 * (2.0 * std::f32::consts::PI).ln());
-                let log_ratio = logp - old_logp;
-                let ratio = log_ratio.clone().exp();
-                let surr1 = ratio.clone() * adv_t.clone();
-                let surr2 = ratio.clamp(1.0 - p.clip as f32, 1.0 + p.clip as f32) * adv_t;
-                let policy_loss = surr1.min_pair(surr2).mean().neg();
-                let v: Tensor<1> = heads.value.reshape([idx.len()]);
-                let v_clip =
-                    old_v.clone() + (v.clone() - old_v).clamp(-(p.clip as f32), p.clip as f32);
-                let l1 = (v - ret_t.clone()).powi_scalar(2);
-                let l2 = (v_clip - ret_t).powi_scalar(2);
-                let value_loss = l1.max_pair(l2).mean() * 0.5;
-                let (couts, _) = self.cost.trunk.sequence(&net_cfg, obs, h0, masks, t_len);
-                let vc: Tensor<1> = self.cost.value(couts).reshape([idx.len()]);
-                let cost_loss = (vc - ret_ct).powi_scalar(2).mean() * 0.5;
-                let mut loss = value_loss.clone() * (p.value_coef as f32)
-                    + policy_loss.clone()
-                    + cost_loss.clone() * (p.cost_value_coef as f32);
-                let mut imitation_loss = 0.0;
-                if imitation > 0.0 {
-                    let d = heads.mean.clone() - pairs(&ro.expert);
-                    let l: Tensor<1> = (d.clone() * d).sum_dim(1).reshape([idx.len()]).mean();
-                    imitation_loss = f64::from(l.clone().into_scalar::<f32>());
-                    loss = loss + l * imitation;
-                }
-                let scalar = |t: Tensor<1>| f64::from(t.into_scalar::<f32>());
-                let loss_v = scalar(loss.clone());
-                if !loss_v.is_finite() {
+                let batch = MiniBatch {
+                    obs: idx.iter().map(|&i| ro.obs[i]).collect(),
+                    h0: mb
+                        .iter()
+                        .flat_map(|&env| ro.h0[env * g..(env + 1) * g].iter().copied())
+                        .collect(),
+                    masks: idx.iter().map(|&i| ro.masks[i]).collect(),
+                    steps: t_len,
+                    actions: pairs(&ro.actions),
+                    old_logp: f32s(&ro.logp),
+                    old_values: f32s(&ro.values),
+                    advantages: f32s(adv),
+                    returns: f32s(ret_r),
+                    cost_returns: f32s(ret_c),
+                    expert: pairs(&ro.expert),
+                };
+                let mut out = match self.learner {
+                    Learner::Fast => learn::fast_step(
+                        &self.ac_params,
+                        &self.cost_params,
+                        &net_cfg,
+                        &batch,
+                        &coefs,
+                    ),
+                    Learner::Burn => learn::burn_step(
+                        &self.ac,
+                        &self.cost,
+                        &net_cfg,
+                        &batch,
+                        &coefs,
+                        &self.device,
+                    ),
+                };
+                if !out.loss.is_finite() {
                     return Err(TrainError::NonFinite {
                         update: self.update,
                         what: "loss",
                     });
                 }
-                let kl = scalar((ratio_kl(log_ratio)).mean());
-                let grads = loss.backward();
-                let mut g_ac = net::gradients(&self.ac, &grads);
-                let mut g_cost = net::gradients(&self.cost, &grads);
-                let norm = ppo::clip_global_norm(&mut g_ac, p.max_grad_norm);
-                ppo::clip_global_norm(&mut g_cost, p.cost_max_grad_norm);
+                let norm = ppo::clip_global_norm(&mut out.ac_grads, p.max_grad_norm);
+                ppo::clip_global_norm(&mut out.cost_grads, p.cost_max_grad_norm);
                 if !norm.is_finite() {
                     return Err(TrainError::NonFinite {
                         update: self.update,
                         what: "gradient norm",
                     });
                 }
-                self.ac_adam.step(&mut self.ac_params, &g_ac);
-                self.cost_adam.step(&mut self.cost_params, &g_cost);
-                self.ac = net::load(self.ac.clone(), &self.ac_params);
-                self.cost = net::load(self.cost.clone(), &self.cost_params);
-                let l = [
-                    scalar(policy_loss),
-                    scalar(value_loss),
-                    scalar(cost_loss),
-                    imitation_loss,
-                ];
+                self.ac_adam.step(&mut self.ac_params, &out.ac_grads);
+                self.cost_adam.step(&mut self.cost_params, &out.cost_grads);
+                if self.learner == Learner::Burn {
+                    self.load_modules();
+                }
+                let l = [out.policy, out.value, out.cost_value, out.imitation];
                 for k in 0..4 {
                     epoch[k] += l[k] / p.minibatches as f64;
                 }
                 // [policy, value, cost value, grad norm, KL, imitation]
-                for (sum, v) in sums.iter_mut().zip([l[0], l[1], l[2], norm, kl, l[3]]) {
+                for (sum, v) in sums.iter_mut().zip([l[0], l[1], l[2], norm, out.kl, l[3]]) {
                     *sum += v;
                 }
                 count += 1.0;
             }
             epoch_means.push(epoch);
         }
+        if self.learner == Learner::Fast {
+            self.load_modules();
+        }
         let first = epoch_means.first().copied().unwrap_or_default();
         let last = epoch_means.last().copied().unwrap_or_default();
         Ok((sums.map(|s| s / count.max(1.0)), first, last))
+    }
+
+    /// Copies the flat parameters into the burn modules (the export's and burn's learner's).
+    fn load_modules(&mut self) {
+        self.ac = net::load(self.ac.clone(), &self.ac_params);
+        self.cost = net::load(self.cost.clone(), &self.cost_params);
     }
 
     /// Writes a checkpoint into `dir` (`checkpoint.toml` + `weights.bin`, replaced atomically).
@@ -896,8 +918,7 @@ impl Trainer {
         if !check(&fresh_ac, &t.ac_params) {
             return Err(ckpt_err(&w, "tensor sizes do not match the network"));
         }
-        t.ac = net::load(t.ac.clone(), &t.ac_params);
-        t.cost = net::load(t.cost.clone(), &t.cost_params);
+        t.load_modules();
         t.update = meta.update;
         t.steps = meta.steps;
         t.lagrange = meta.lagrange;
@@ -919,11 +940,6 @@ impl Trainer {
         }
         Ok(t)
     }
-}
-
-fn ratio_kl(log_ratio: Tensor<1>) -> Tensor<1> {
-    // k3 estimator of KL(old || new): (r - 1) - log r.
-    (log_ratio.clone().exp() - 1.0) - log_ratio
 }
 
 fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
