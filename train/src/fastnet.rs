@@ -250,8 +250,22 @@ fn tanh_back(y: &[f32], dy: &mut [f32]) {
     }
 }
 
+/// Eight partial sums, added in a fixed order, so that the loop vectorises.
 fn dot(a: &[f32], b: &[f32]) -> f32 {
-    a.iter().zip(b).map(|(x, y)| x * y).sum()
+    let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
+    let tail: f32 = ca
+        .remainder()
+        .iter()
+        .zip(cb.remainder())
+        .map(|(x, y)| x * y)
+        .sum();
+    let mut acc = [0.0f32; 8];
+    for (x, y) in ca.zip(cb) {
+        for k in 0..8 {
+            acc[k] += x[k] * y[k];
+        }
+    }
+    acc.iter().sum::<f32>() + tail
 }
 
 /// `y += a x`.
@@ -481,8 +495,9 @@ fn trunk_forward(p: &[Vec<f32>], cfg: &NetConfig, seq: Sequence) -> TrunkPass {
                 &hout[(row - b) * g..][..g]
             };
             let mask = seq.masks[row];
-            let dst: Vec<f32> = prev.iter().map(|&v| v * mask).collect();
-            hm[row * g..][..g].copy_from_slice(&dst);
+            for (dst, &v) in hm[row * g..][..g].iter_mut().zip(prev) {
+                *dst = v * mask;
+            }
         }
         gh.extend(forward(hidden, &hm[rows.start * g..rows.end * g], b));
         for row in rows {

@@ -280,14 +280,10 @@ fn checkpoint(trainer: &Trainer, out: &Path) -> anyhow::Result<()> {
 const SGEMM_S: f64 = 1.0;
 
 fn bench(updates: u64, presets: &str, schedules: &str, learners: &str) -> anyhow::Result<()> {
-    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
     println!(
         "{} cores, load average before: {}",
         std::thread::available_parallelism().map_or(0, |n| n.get()),
-        load.split_whitespace()
-            .take(3)
-            .collect::<Vec<_>>()
-            .join(" ")
+        load_average()
     );
     let learners = learners
         .split(',')
@@ -360,13 +356,15 @@ fn bench(updates: u64, presets: &str, schedules: &str, learners: &str) -> anyhow
             }
         }
     }
-    let load = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
-    println!(
-        "\nload average after: {}",
-        load.split_whitespace()
-            .take(3)
-            .collect::<Vec<_>>()
-            .join(" ")
-    );
+    println!("\nload average after: {}", load_average());
     Ok(())
+}
+
+/// The 1, 5 and 15 minute load averages (`uptime`'s), or "" where /proc has none.
+fn load_average() -> String {
+    let text = std::fs::read_to_string("/proc/loadavg").unwrap_or_default();
+    text.split_whitespace()
+        .take(3)
+        .collect::<Vec<_>>()
+        .join(" ")
 }
