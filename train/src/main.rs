@@ -326,24 +326,33 @@ fn bench(updates: u64, presets: &str, schedules: &str, learners: &str) -> anyhow
                 total_steps: u64::MAX / 2,
                 ..base
             };
-            let mut first_rate = None;
+            let mut runs = Vec::new();
             for &learner in &learners {
                 let mut t = Trainer::new(&cfg)?;
                 t.set_learner(learner);
                 t.update()?;
-                let start = Instant::now();
-                let (mut sim, mut act, mut learn, mut gflop) = (0.0, 0.0, 0.0, 0.0);
-                for _ in 0..updates {
+                runs.push((learner, t, [0.0f64; 5]));
+            }
+            // The learners take turns, one update each, so that a changing load falls on all
+            // of them alike.
+            for _ in 0..updates {
+                for (_, t, sums) in &mut runs {
+                    let start = Instant::now();
                     let r = t.update()?;
-                    sim += r.sim_s;
-                    act += r.act_s;
-                    learn += r.learn_s;
-                    gflop += r.learn_gflop;
+                    let secs = start.elapsed().as_secs_f64();
+                    for (sum, v) in
+                        sums.iter_mut()
+                            .zip([secs, r.sim_s, r.act_s, r.learn_s, r.learn_gflop])
+                    {
+                        *sum += v;
+                    }
                 }
-                let secs = start.elapsed().as_secs_f64();
-                let rate = (updates * cfg.steps_per_update()) as f64 / secs;
-                let n = updates.max(1) as f64;
-                let first = *first_rate.get_or_insert(rate);
+            }
+            let steps = (updates * cfg.steps_per_update()) as f64;
+            let n = updates.max(1) as f64;
+            let first = runs.first().map_or(1.0, |r| steps / r.2[0]);
+            for (learner, _, [secs, sim, act, learn, gflop]) in &runs {
+                let rate = steps / secs;
                 println!(
                     "| {schedule} | {p} | {learner:?} | {rate:.0} | {:.2} | {:.2} | {:.2} | {:.2} | {:.1} | {ceiling:.1} | {:.2}x |",
                     60.0 * n / secs,
