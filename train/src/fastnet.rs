@@ -152,19 +152,47 @@ fn gemm(
     }
 }
 
-/// Measured `gemm` throughput in GFLOP/s (2 flops per multiply-add) for `[m, k] x [k, n]`,
-/// repeated for at least `seconds`: the machine's single-thread ceiling at a shape.
+/// Measured `gemm` throughput in GFLOP (2 flops per multiply-add) per second of this thread's
+/// CPU time for `[m, k] x [k, n]`, repeated for at least `seconds` of it: the machine's
+/// single-thread ceiling at a shape, whatever share of a core the scheduler gives a shared
+/// machine's process.
 pub fn gemm_gflops(m: usize, n: usize, k: usize, seconds: f64) -> f64 {
     let a: Vec<f32> = (0..m * k).map(|i| (i % 7) as f32 * 0.1).collect();
     let b: Vec<f32> = (0..k * n).map(|i| (i % 5) as f32 * 0.1).collect();
     let mut c = vec![0.0f32; m * n];
-    let start = std::time::Instant::now();
+    let start = cpu_seconds(CpuClock::Thread);
     let mut reps = 0u64;
-    while reps == 0 || start.elapsed().as_secs_f64() < seconds {
+    while reps == 0 || cpu_seconds(CpuClock::Thread) - start < seconds {
         gemm(m, n, k, &a, false, &b, false, &mut c, false);
         reps += 1;
     }
-    2.0 * (m * n * k) as f64 * reps as f64 / start.elapsed().as_secs_f64() / 1e9
+    2.0 * (m * n * k) as f64 * reps as f64 / (cpu_seconds(CpuClock::Thread) - start) / 1e9
+}
+
+/// Whose CPU time [`cpu_seconds`] reads.
+#[derive(Clone, Copy, Debug)]
+pub enum CpuClock {
+    /// The calling thread's.
+    Thread,
+    /// The whole process's, every thread together.
+    Process,
+}
+
+/// CPU seconds used so far by the thread or the process (0 where the clock is unavailable).
+pub fn cpu_seconds(clock: CpuClock) -> f64 {
+    let id = match clock {
+        CpuClock::Thread => libc::CLOCK_THREAD_CPUTIME_ID,
+        CpuClock::Process => libc::CLOCK_PROCESS_CPUTIME_ID,
+    };
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid timespec for the call to fill.
+    if unsafe { libc::clock_gettime(id, &mut ts) } != 0 {
+        return 0.0;
+    }
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
 }
 
 /// A linear layer's weight `[inp, out]` and bias.

@@ -290,7 +290,7 @@ fn bench(updates: u64, presets: &str, schedules: &str, learners: &str) -> anyhow
         .map(|l| Learner::from_name(l).with_context(|| format!("unknown learner {l:?}")))
         .collect::<anyhow::Result<Vec<_>>>()?;
     let mut ceilings = Vec::new();
-    println!("\n| sgemm, one thread | GFLOP/s |\n|---|---|");
+    println!("\n| sgemm, one thread | GFLOP per CPU-second |\n|---|---|");
     for p in presets.split(',') {
         let net = NetConfig::preset(p).with_context(|| format!("unknown preset {p:?}"))?;
         // A per-human layer over a mini-batch's humans, the GRU's step, a large square.
@@ -310,9 +310,9 @@ fn bench(updates: u64, presets: &str, schedules: &str, learners: &str) -> anyhow
         fastnet::gemm_gflops(1024, 1024, 1024, SGEMM_S)
     );
     println!(
-        "\n| schedule | preset | learner | env steps/s | updates/min | sim s/update | act s/update | learn s/update | learn GFLOP/s | sgemm ceiling | speed-up |"
+        "\n| schedule | preset | learner | env steps/s | updates/min | sim s/update | act s/update | learn s/update | learn cores | learn GFLOP/s | per CPU-second | sgemm ceiling | speed-up |"
     );
-    println!("|---|---|---|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|---|---|---|");
     for schedule in schedules.split(',') {
         for &(p, ceiling) in &ceilings {
             let base = match schedule {
@@ -331,7 +331,7 @@ fn bench(updates: u64, presets: &str, schedules: &str, learners: &str) -> anyhow
                 let mut t = Trainer::new(&cfg)?;
                 t.set_learner(learner);
                 t.update()?;
-                runs.push((learner, t, [0.0f64; 5]));
+                runs.push((learner, t, [0.0f64; 6]));
             }
             // The learners take turns, one update each, so that a changing load falls on all
             // of them alike.
@@ -340,10 +340,14 @@ fn bench(updates: u64, presets: &str, schedules: &str, learners: &str) -> anyhow
                     let start = Instant::now();
                     let r = t.update()?;
                     let secs = start.elapsed().as_secs_f64();
-                    for (sum, v) in
-                        sums.iter_mut()
-                            .zip([secs, r.sim_s, r.act_s, r.learn_s, r.learn_gflop])
-                    {
+                    for (sum, v) in sums.iter_mut().zip([
+                        secs,
+                        r.sim_s,
+                        r.act_s,
+                        r.learn_s,
+                        r.learn_gflop,
+                        r.learn_cpu_s,
+                    ]) {
                         *sum += v;
                     }
                 }
@@ -351,15 +355,17 @@ fn bench(updates: u64, presets: &str, schedules: &str, learners: &str) -> anyhow
             let steps = (updates * cfg.steps_per_update()) as f64;
             let n = updates.max(1) as f64;
             let first = runs.first().map_or(1.0, |r| steps / r.2[0]);
-            for (learner, _, [secs, sim, act, learn, gflop]) in &runs {
+            for (learner, _, [secs, sim, act, learn, gflop, cpu]) in &runs {
                 let rate = steps / secs;
                 println!(
-                    "| {schedule} | {p} | {learner:?} | {rate:.0} | {:.2} | {:.2} | {:.2} | {:.2} | {:.1} | {ceiling:.1} | {:.2}x |",
+                    "| {schedule} | {p} | {learner:?} | {rate:.0} | {:.2} | {:.2} | {:.2} | {:.2} | {:.2} | {:.1} | {:.1} | {ceiling:.1} | {:.2}x |",
                     60.0 * n / secs,
                     sim / n,
                     act / n,
                     learn / n,
+                    cpu / learn.max(1e-9),
                     gflop / learn.max(1e-9),
+                    gflop / cpu.max(1e-9),
                     rate / first
                 );
             }

@@ -27,7 +27,7 @@ use sonic_sim::sonic_env::{EnvError, SonicEnv};
 use sonic_sim::world::Event;
 
 use crate::config::{ConfigError, TrainConfig, Variant};
-use crate::fastnet;
+use crate::fastnet::{self, CpuClock};
 use crate::learn::{self, Learner, LossCoefs, MiniBatch};
 use crate::net::{self, ActorCritic, CostCritic};
 use crate::ppo::{self, Adam, Lagrange};
@@ -205,6 +205,9 @@ pub struct CurveRow {
     /// ([`fastnet::learn_flops`]).
     #[serde(default)]
     pub learn_gflop: f64,
+    /// CPU seconds of the learning, all threads together.
+    #[serde(default)]
+    pub learn_cpu_s: f64,
     /// Mean [policy, value, cost value] loss of the first PPO epoch of this update.
     #[serde(default)]
     pub first_epoch: [f64; 3],
@@ -432,6 +435,7 @@ impl Trainer {
         let t_start = Instant::now();
         let (rollout, last_obs, sim_s, act_s) = self.rollout();
         let t_learn = Instant::now();
+        let cpu_learn = fastnet::cpu_seconds(CpuClock::Process);
         let e = self.cfg.ppo.num_envs;
         let t_len = self.cfg.ppo.rollout_len;
         // Bootstrap values V(s_T), V_c(s_T) with the state after the last step.
@@ -494,6 +498,7 @@ impl Trainer {
             .collect();
         let (losses, first_epoch, last_epoch) = self.ppo_epochs(&rollout, &adv, &ret_r, &ret_c)?;
         let learn_s = t_learn.elapsed().as_secs_f64();
+        let learn_cpu_s = fastnet::cpu_seconds(CpuClock::Process) - cpu_learn;
         self.update += 1;
         self.steps += n as u64;
         let mut row = self.curve_row(
@@ -506,6 +511,7 @@ impl Trainer {
         row.first_epoch = [first_epoch[0], first_epoch[1], first_epoch[2]];
         row.last_epoch = [last_epoch[0], last_epoch[1], last_epoch[2]];
         row.imitation_fit = [first_epoch[3], last_epoch[3]];
+        row.learn_cpu_s = learn_cpu_s;
         row.learn_gflop = self.cfg.ppo.epochs as f64
             * fastnet::learn_flops(&self.cfg.net, &rollout.obs, self.learner == Learner::Burn)
             / 1e9;
@@ -548,6 +554,7 @@ impl Trainer {
             act_s,
             learn_s,
             learn_gflop: 0.0,
+            learn_cpu_s: 0.0,
             first_epoch: [0.0; 3],
             last_epoch: [0.0; 3],
             imitation_fit: [0.0; 2],
