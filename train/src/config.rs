@@ -266,10 +266,11 @@ pub struct TrainConfig {
 
 impl Default for TrainConfig {
     /// Tuned for 2 CPU cores (docs/training.md): the compact network, 64 envs x 64 steps (learning
-    /// is bound by the per-op cost of small batches: 64 envs give 2.4x the steps/s of 16), 4 epochs
-    /// of 4 mini-batches, lr 3e-4 (10x the paper's, which assumes 2e7 steps), std 0.3, the
-    /// reference's lambda learning rate, and the privileged teacher's guidance (weight 10, falling
-    /// to 0 at 4e6 steps, so 6.7 at the end of the 1.31e6-step run). docs/training.md says why.
+    /// is bound by the per-op cost of small batches: 64 envs give 2.4x the steps/s of 16), 8 epochs
+    /// of 4 mini-batches at lr 1e-3, std 0.3, the reference's lambda learning rate, and cloning the
+    /// constant-velocity teacher: imitation weight 1000, held, so that the imitation term leads
+    /// the shared trunk while the value heads, the cost critic and lambda learn as in PPO-Lagrangian
+    /// (session 4's recipe, the shipped policy's). docs/training.md says why.
     fn default() -> Self {
         let mut env = SonicEnvConfig::default();
         env.world.ground_truth_futures = false;
@@ -278,14 +279,14 @@ impl Default for TrainConfig {
             net: NetConfig::COMPACT,
             variant: Variant::Sonic,
             seed: 42,
-            total_steps: 1_310_720,
+            total_steps: 1_638_400,
             penalty_coef: 1.0,
             ppo: PpoConfig {
                 num_envs: 64,
                 rollout_len: 64,
-                epochs: 4,
+                epochs: 8,
                 minibatches: 4,
-                lr: 3e-4,
+                lr: 1e-3,
                 cost_lr: 3e-4,
                 clip: 0.2,
                 cost_max_grad_norm: 0.5,
@@ -294,9 +295,9 @@ impl Default for TrainConfig {
             },
             lagrange: LagrangeConfig::default(),
             imitation: ImitationConfig {
-                expert: Expert::Oracle,
-                coef: 10.0,
-                decay_steps: 4_000_000,
+                expert: Expert::CvTeacher,
+                coef: 1000.0,
+                decay_steps: 1_000_000_000,
             },
             checkpoint_every: 20,
             env,
