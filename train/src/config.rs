@@ -279,7 +279,7 @@ impl Default for TrainConfig {
             net: NetConfig::COMPACT,
             variant: Variant::Sonic,
             seed: 42,
-            total_steps: 1_638_400,
+            total_steps: 1_146_880,
             penalty_coef: 1.0,
             ppo: PpoConfig {
                 num_envs: 64,
