@@ -269,6 +269,16 @@ struct Planning {
 }
 
 impl Planning {
+    /// Person `p` now, at least `person_radius_m` wide, moving at its constant-velocity
+    /// prediction's velocity.
+    fn body(&self, p: &PersonPrediction) -> Body {
+        Body {
+            pos: p.pos,
+            vel: (p.future[0] - p.pos) / self.dt_s,
+            radius_m: p.radius_m.max(self.person_radius_m),
+        }
+    }
+
     /// The ORCA planner's velocity for `robot` among the reported people of `predictions`.
     fn orca_velocity(
         &self,
@@ -277,21 +287,17 @@ impl Planning {
         radii: &RadiusSet,
         robot: RobotState,
     ) -> Vector2<f64> {
-        let (dt, min_radius_m, steps) = (self.dt_s, self.person_radius_m, self.predicted_steps);
+        let steps = self.predicted_steps;
         let agents = predictions
             .people
             .iter()
             .zip(&radii.people)
             .filter(|(p, _)| p.reported)
             .flat_map(move |(p, r)| {
-                // The constant-velocity prediction's velocity, as the reference baseline gives
-                // each future slice its velocity.
-                let vel = (p.future[0] - p.pos) / dt;
-                let now = Body {
-                    pos: p.pos,
-                    vel,
-                    radius_m: p.radius_m.max(min_radius_m),
-                };
+                // Each future slice moves at the prediction's velocity, as in the reference
+                // baseline.
+                let now = self.body(p);
+                let vel = now.vel;
                 let ahead = p
                     .future
                     .iter()
@@ -315,7 +321,7 @@ impl Planning {
             max_speed_mps: self.max_speed_mps,
             neighbor_dist_m: 10.0,
         };
-        orca.crowdnav_velocity(&me, agents, &OrcaConfig::default(), dt)
+        orca.crowdnav_velocity(&me, agents, &OrcaConfig::default(), self.dt_s)
     }
 }
 
@@ -463,23 +469,19 @@ impl DecisionCore {
                 let preferred =
                     self.planning
                         .orca_velocity(orca, &self.predictions, &self.radii, robot);
-                let (dt_s, min_radius_m) = (self.planning.dt_s, self.planning.person_radius_m);
+                let planning = &self.planning;
                 let people = self
                     .predictions
                     .people
                     .iter()
                     .filter(|p| p.reported)
-                    .map(move |p| Body {
-                        pos: p.pos,
-                        vel: (p.future[0] - p.pos) / dt_s,
-                        radius_m: p.radius_m.max(min_radius_m),
-                    });
+                    .map(move |p| planning.body(p));
                 let ego = Ego {
                     pos: robot.pos,
                     goal: robot.goal,
                     radius_m: self.planning.robot_radius_m,
                     max_speed_mps: self.planning.max_speed_mps,
-                    dt_s,
+                    dt_s: self.planning.dt_s,
                 };
                 plan_constant_velocity(&ego, people, Some(preferred))
             }

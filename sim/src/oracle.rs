@@ -240,7 +240,7 @@ fn scored<'a>(
 /// Steps `clone` HORIZON + DANGER_WINDOW times with the robot action `action(k)` at step k, and
 /// returns the crowd at every step from the current one.
 fn rollout(clone: &mut World, action: impl Fn(usize) -> Vector2<f64>) -> VecDeque<Crowd> {
-    let mut crowd = VecDeque::with_capacity(HORIZON + DANGER_WINDOW + 1);
+    let mut crowd = VecDeque::with_capacity(FUTURE_STEPS);
     crowd.push_back(crowd_of(clone));
     for k in 0..HORIZON + DANGER_WINDOW {
         clone.step(action(k));
