@@ -478,6 +478,7 @@ impl DecisionCore {
                     .map(move |p| planning.body(p));
                 let ego = Ego {
                     pos: robot.pos,
+                    vel: robot.vel,
                     goal: robot.goal,
                     radius_m: self.planning.robot_radius_m,
                     max_speed_mps: self.planning.max_speed_mps,

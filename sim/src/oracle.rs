@@ -49,6 +49,11 @@ const REACTIVE_CANDIDATES: usize = 8;
 /// Arrival steps by which the teacher of [`OracleRobot::teacher`] prefers the ORCA robot's
 /// velocity.
 const TEACHER_ORCA_PREFERENCE_STEPS: f64 = 2.0;
+/// Arrival steps the constant-velocity planner charges per maximum speed of change from the
+/// robot's current velocity: near-ties go to the plan the robot is already following, so that
+/// its choices (and a student's labels) do not flip between sides of a person from one step to
+/// the next.
+const COMMITMENT_STEPS: f64 = 0.5;
 
 /// People the planner plans around (the world's humans, or a robot's tracks).
 pub const MAX_PEOPLE: usize = 64;
@@ -62,6 +67,8 @@ const FUTURE_STEPS: usize = HORIZON + DANGER_WINDOW + 1;
 pub struct Ego {
     /// Position.
     pub pos: Vector2<f64>,
+    /// Current velocity.
+    pub vel: Vector2<f64>,
     /// Goal.
     pub goal: Vector2<f64>,
     /// Radius.
@@ -77,6 +84,7 @@ impl Ego {
         let r = world.robot();
         Self {
             pos: r.pos,
+            vel: r.vel,
             goal: r.goal,
             radius_m: r.radius_m,
             max_speed_mps: r.v_pref_mps,
@@ -203,7 +211,8 @@ fn constant_velocity_future(
 /// The constant-velocity planner (no privileged information, no allocation): the best first
 /// velocity for `ego` among the candidate plans, every person in `people` walking on at its
 /// current velocity. `preferred` (ORCA's velocity, say) wins where it is safe and at most
-/// `TEACHER_ORCA_PREFERENCE_STEPS` steps slower to arrive.
+/// `TEACHER_ORCA_PREFERENCE_STEPS` steps slower to arrive; a change of velocity costs
+/// `COMMITMENT_STEPS` per maximum speed.
 pub fn plan_constant_velocity(
     ego: &Ego,
     people: impl Iterator<Item = Body> + Clone,
@@ -214,6 +223,7 @@ pub fn plan_constant_velocity(
         ego,
         &crowd,
         preferred.map(|v| (v, TEACHER_ORCA_PREFERENCE_STEPS)),
+        COMMITMENT_STEPS,
     )
     .min_by(|a, b| a.0.total_cmp(&b.0))
     .map_or_else(Vector2::zeros, |(_, plan)| {
@@ -222,19 +232,24 @@ pub fn plan_constant_velocity(
 }
 
 /// Every candidate plan with its score against `crowd`, in a fixed order: the preferred velocity
-/// held for each of `HOLDS` (its score lowered by the preference), then [`candidates`].
+/// held for each of `HOLDS` (its score lowered by the preference), then [`candidates`]; each
+/// score raised by `commitment` steps per maximum speed of change from the current velocity.
 fn scored<'a>(
     ego: &'a Ego,
     crowd: &'a impl Index<usize, Output = Crowd>,
     preferred: Option<(Vector2<f64>, f64)>,
+    commitment: f64,
 ) -> impl Iterator<Item = (f64, Plan)> + 'a {
+    let change = move |plan: Plan| commitment * (plan.vel - ego.vel).norm() / ego.max_speed_mps;
     let preferred = preferred.into_iter().flat_map(move |(vel, steps)| {
         HOLDS.map(move |hold| {
             let plan = Plan { vel, hold };
-            (score(plan, ego, crowd) - steps, plan)
+            (score(plan, ego, crowd) - steps + change(plan), plan)
         })
     });
-    preferred.chain(candidates(ego.max_speed_mps).map(move |p| (score(p, ego, crowd), p)))
+    preferred.chain(
+        candidates(ego.max_speed_mps).map(move |p| (score(p, ego, crowd) + change(p), p)),
+    )
 }
 
 /// Steps `clone` HORIZON + DANGER_WINDOW times with the robot action `action(k)` at step k, and
@@ -332,7 +347,7 @@ impl RobotPolicy for OracleRobot {
         let Some((_, _, crowd)) = &self.cache else {
             return Vector2::zeros();
         };
-        let mut ranked: Vec<(f64, Plan)> = scored(&ego, crowd, preferred).collect();
+        let mut ranked: Vec<(f64, Plan)> = scored(&ego, crowd, preferred, 0.0).collect();
         // Stable sort: ties keep the candidate order, so the choice is deterministic.
         ranked.sort_by(|a, b| a.0.total_cmp(&b.0));
         let mut best = ranked.first().copied();
@@ -441,6 +456,29 @@ mod tests {
                     "{name}: gap {gap} m, visible robot {visible}"
                 );
             }
+        }
+    }
+
+    #[test]
+    fn the_constant_velocity_planner_keeps_to_the_side_it_is_already_taking() {
+        // A person standing on the robot's straight line to its goal: passing on the left and on
+        // the right are mirror images and score the same but for the change of velocity.
+        let person = Body {
+            pos: Vector2::new(0.0, -2.5),
+            vel: Vector2::zeros(),
+            radius_m: 0.4,
+        };
+        for side in [-1.0, 1.0] {
+            let ego = Ego {
+                pos: Vector2::new(0.0, -4.0),
+                vel: Vector2::new(0.1 * side, 0.5),
+                goal: Vector2::new(0.0, 4.0),
+                radius_m: 0.3,
+                max_speed_mps: 1.0,
+                dt_s: 0.25,
+            };
+            let v = plan_constant_velocity(&ego, std::iter::once(person), None);
+            assert_eq!(v.x.signum(), side, "moving to side {side}, planned {v:?}");
         }
     }
 

@@ -94,6 +94,10 @@ pub struct PpoConfig {
     pub minibatches: usize,
     /// Actor-critic learning rate (F.1: 3e-5).
     pub lr: f64,
+    /// Actor-critic learning rate at the run's last step, reached linearly from `lr` (absent:
+    /// `lr` throughout, as in F.1).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub lr_final: Option<f64>,
     /// Cost critic learning rate (F.1: 1.5e-5).
     pub cost_lr: f64,
     /// Adam epsilon (F.1: 1e-5).
@@ -123,6 +127,13 @@ impl Default for PpoConfig {
 }
 
 impl PpoConfig {
+    /// The actor-critic learning rate after `steps` of a run of `total_steps`.
+    pub fn lr_at(&self, steps: u64, total_steps: u64) -> f64 {
+        let done = (steps as f64 / total_steps.max(1) as f64).min(1.0);
+        self.lr_final
+            .map_or(self.lr, |last| self.lr + (last - self.lr) * done)
+    }
+
     /// The reference's values (F.1).
     pub fn paper() -> Self {
         Self {
@@ -131,6 +142,7 @@ impl PpoConfig {
             epochs: 5,
             minibatches: 32,
             lr: 3e-5,
+            lr_final: None,
             cost_lr: 1.5e-5,
             adam_eps: 1e-5,
             clip: 0.08,
@@ -369,6 +381,7 @@ impl TrainConfig {
         }
         for (field, v, lo, hi) in [
             ("ppo.lr", p.lr, 0.0, 1.0),
+            ("ppo.lr_final", p.lr_final.unwrap_or(p.lr), 0.0, 1.0),
             ("ppo.cost_lr", p.cost_lr, 0.0, 1.0),
             ("ppo.adam_eps", p.adam_eps, 1e-12, 1.0),
             ("ppo.clip", p.clip, 1e-4, 1.0),
@@ -409,6 +422,20 @@ impl TrainConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_learning_rate_falls_linearly_to_its_final_value_or_holds() {
+        let mut p = PpoConfig {
+            lr: 1e-3,
+            ..PpoConfig::paper()
+        };
+        assert_eq!(p.lr_at(500, 1_000), 1e-3);
+        p.lr_final = Some(2e-4);
+        assert_eq!(p.lr_at(0, 1_000), 1e-3);
+        assert!((p.lr_at(500, 1_000) - 6e-4).abs() < 1e-12);
+        assert!((p.lr_at(1_000, 1_000) - 2e-4).abs() < 1e-12);
+        assert_eq!(p.lr_at(5_000, 1_000), p.lr_at(1_000, 1_000));
+    }
 
     #[test]
     fn imitation_weight_falls_linearly_to_zero() {

@@ -250,7 +250,7 @@ fn train(trainer: &mut Trainer, out: &Path) -> anyhow::Result<()> {
         if !std::io::stderr().is_terminal() {
             // The bar is hidden without a terminal (nohup, systemd): one line per update instead.
             eprintln!(
-                "update {} steps {} wall {:.0} s | R {:.2} C {:.3} lam {:.3} SR {:.2} CR {:.2} | imitation {:.4} | {:.0} steps/s",
+                "update {} steps {} wall {:.0} s | R {:.2} C {:.3} lam {:.3} SR {:.2} CR {:.2} | imitation {:.4} (epochs {:.4} -> {:.4}) | {:.0} steps/s",
                 row.update,
                 row.steps,
                 row.wall_s,
@@ -260,6 +260,8 @@ fn train(trainer: &mut Trainer, out: &Path) -> anyhow::Result<()> {
                 row.sr,
                 row.cr,
                 row.imitation_loss,
+                row.imitation_fit[0],
+                row.imitation_fit[1],
                 row.steps_per_s
             );
         }
