@@ -64,7 +64,7 @@ fn main() -> anyhow::Result<()> {
     };
     let model = concat!(
         env!("CARGO_MANIFEST_DIR"),
-        "/../models/assets/sonic-cvt-s42.onnx"
+        "/../models/assets/sonic-cv-s42.onnx"
     );
     let (mut stack, mut sim, mut onnx) = stand_in_with_onnx(StandIn::Orca, model.as_ref())?;
 

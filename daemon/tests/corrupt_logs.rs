@@ -98,7 +98,7 @@ fn no_damage_panics_or_passes_unseen() {
     let mut inputs: Vec<(String, Vec<u8>)> = Vec::new();
     // Every byte of the records at both ends (header, schemas, metadata; summary, footer), every
     // 31st in between.
-    let ends = |at: usize| at < 2048 || at + 512 > good.len() || at % 31 == 0;
+    let ends = |at: usize| at < 2048 || at + 512 > good.len() || at.is_multiple_of(31);
     for at in (0..good.len()).filter(|&at| ends(at)) {
         let mut b = good.clone();
         b[at] ^= 0xff;

@@ -78,7 +78,7 @@ const STEPS: usize = 3000;
 
 /// The shipped policy.
 fn model_path() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/assets/sonic-cvt-s42.onnx")
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/assets/sonic-cv-s42.onnx")
 }
 
 #[test]

@@ -142,7 +142,11 @@ impl OracleRobot {
     }
 
     /// The teacher of [`OracleRobot::teacher`] planning on the constant-velocity future of the
-    /// visible humans, so that its labels depend only on what a student observes.
+    /// visible humans, each as wide as the widest human (`humans.radius_max_m`), so that its labels
+    /// depend only on what a student observes (positions and velocities, not radii); it keeps to
+    /// the side it is taking ([`plan_constant_velocity`]). 5 x 250 episodes: SR 95.5 % in
+    /// distribution (96.9 % with the true radii, but a student cloning that teacher collided more
+    /// than twice as often: docs/training.md).
     pub fn constant_velocity_teacher() -> Self {
         Self {
             foresight: Foresight::ConstantVelocity,
@@ -336,11 +340,16 @@ impl RobotPolicy for OracleRobot {
         let preferred = (self.orca_preference_steps > 0.0)
             .then(|| (self.orca.act(world), self.orca_preference_steps));
         if self.foresight == Foresight::ConstantVelocity {
+            // Every person as wide as the widest: a student does not observe radii.
+            let radius_m = world.config().humans.radius_max_m;
             let visible = world
                 .humans()
                 .iter()
                 .filter(|h| h.visible)
-                .map(|h| h.body());
+                .map(move |h| Body {
+                    radius_m,
+                    ..h.body()
+                });
             return plan_constant_velocity(&ego, visible, preferred.map(|(v, _)| v));
         }
         self.crowd_future(world);

@@ -38,7 +38,7 @@ enum Command {
         /// Start from the paper's hyper-parameters (F.1) instead of the tuned defaults.
         #[arg(long)]
         paper: bool,
-        /// Network preset: compact or paper.
+        /// Network preset: compact, wide or paper.
         #[arg(long)]
         preset: Option<String>,
         /// Variant: rl-no-aci, rl-aci, rl-aci-penalty, crl-collision or sonic.
@@ -206,7 +206,7 @@ fn build_config(
     }
     if let Some(p) = preset {
         cfg.net = NetConfig::preset(&p)
-            .with_context(|| format!("unknown preset {p:?} (expected compact or paper)"))?;
+            .with_context(|| format!("unknown preset {p:?} (expected compact, wide or paper)"))?;
         cfg.preset = p;
     }
     if let Some(v) = variant {

@@ -75,11 +75,27 @@ impl NetConfig {
         mlp: 64,
     };
 
+    /// Every width of `compact` doubled (the attention's 4 heads kept): about 4x its learning time
+    /// per step (docs/training.md); the shipped policy's network since session 5.
+    pub const WIDE: NetConfig = NetConfig {
+        robot: 128,
+        embed1: 128,
+        embed2: 128,
+        heads: 4,
+        spatial: 128,
+        hr: 64,
+        enc: 64,
+        gru: 128,
+        out: 128,
+        mlp: 128,
+    };
+
     /// The preset called `name`.
     pub fn preset(name: &str) -> Option<NetConfig> {
         match name {
             "paper" => Some(Self::PAPER),
             "compact" => Some(Self::COMPACT),
+            "wide" => Some(Self::WIDE),
             _ => None,
         }
     }

@@ -102,7 +102,11 @@ fn check(cmd: &Cmd, cfg: &Config) -> Result<(), Refused> {
             "goal ({x}, {y}): outside the workspace, modes.workspace_radius_m = {radius} m \
              around the origin"
         ))),
-        Cmd::Teleop { vx, vy } if !(f64::from(vx.hypot(vy)) <= speed) => Err(Refused(format!(
+        // NaN is refused too.
+        Cmd::Teleop { vx, vy }
+            if f64::from(vx.hypot(vy))
+                .partial_cmp(&speed)
+                .is_none_or(|o| o.is_gt()) => Err(Refused(format!(
             "teleop ({vx}, {vy}) m/s: faster than robot.max_speed_mps = {speed} m/s"
         ))),
         _ => Ok(()),

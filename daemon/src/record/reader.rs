@@ -1,5 +1,9 @@
 //! Reading the raw ipc messages back, for replay and post-mortems.
 
+// A read error carries the file, the channel and the mcap or decode cause (about 140 bytes); it
+// ends a read, so its size costs nothing on the path of the messages.
+#![allow(clippy::result_large_err)]
+
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::{self, BufReader, Read};
