@@ -106,8 +106,11 @@ const EMULATOR_MAX_RATE_HZ: f64 = 50.0;
 
 /// Revolutions the emulator has made, each with the world step it shows, oldest first.
 struct Feed {
-    /// The step whose scan (`next`) waits for the device's next revolution.
+    /// The step whose scan (`next`) every revolution shows until the lidar node has read it: a
+    /// node that misses a revolution (the driver keeps only the latest) gets the next one.
     pending: Option<ipc::Header>,
+    /// The step the lidar node read last; revolutions that show it again are empty to the node.
+    delivered: Option<ipc::Header>,
     /// That scan.
     next: Box<sonic_models::Scan>,
     /// The step each revolution shows (None: made while no step was due), from `first_seq` on.
@@ -142,6 +145,7 @@ impl EmulatedLidar {
         let us_per_sample = (1e6 / (beams as f64 * EMULATOR_MAX_RATE_HZ)).ceil() as u16;
         let feed = Arc::new(Mutex::new(Feed {
             pending: None,
+            delivered: None,
             next: Box::default(),
             shown: VecDeque::new(),
             first_seq: 1,
@@ -150,7 +154,7 @@ impl EmulatedLidar {
             let feed = feed.clone();
             move |_: f64, scan: &mut sonic_models::Scan| {
                 let mut f = lock(&feed);
-                let step = f.pending.take();
+                let step = f.pending;
                 if step.is_some() {
                     scan.clone_from(&f.next);
                 }
@@ -202,21 +206,42 @@ impl LidarFeed for EmulatedLidar {
              world step is lost"
         );
         let mut f = lock(&self.feed);
-        let mut shown = None;
-        while f.first_seq <= meta.seq {
+        // The step this revolution shows; revolutions the node missed may only have shown it,
+        // the step read before, or the one still shown (every revolution shows a step until
+        // the node has read it, so none is lost).
+        let Some(at) = meta.seq.checked_sub(f.first_seq) else {
+            // Forgotten (MAX_SHOWN revolutions behind): it showed nothing the node still needs.
+            return Ok(None);
+        };
+        let current = f.shown.get(at as usize).copied().flatten();
+        let before = f.delivered;
+        while f.first_seq < meta.seq {
             let seq = f.first_seq;
             let step = f
                 .shown
                 .pop_front()
                 .ok_or_else(|| anyhow::anyhow!("revolution {seq} was never filled"))?;
             f.first_seq += 1;
-            if seq == meta.seq {
-                shown = step;
-            } else if let Some(h) = step {
-                anyhow::bail!(
+            if let Some(h) = step {
+                anyhow::ensure!(
+                    [current, before, f.pending].contains(&Some(h)),
                     "the lidar node missed revolution {seq}, the world at {} ns",
                     h.stamp_ns
                 );
+            }
+        }
+        let seq = meta.seq;
+        let mut shown = f
+            .shown
+            .pop_front()
+            .ok_or_else(|| anyhow::anyhow!("revolution {seq} was never filled"))?;
+        f.first_seq += 1;
+        if shown == before {
+            shown = None;
+        } else if shown.is_some() {
+            f.delivered = shown;
+            if f.pending == shown {
+                f.pending = None;
             }
         }
         Ok(shown)
@@ -471,10 +496,12 @@ mod tests {
         }
     }
 
-    /// The next revolution the lidar node would publish, with its header.
+    /// The next revolution the lidar node would publish, with its header; `previous` is the
+    /// step's scan it published before.
     fn next_step(
         driver: &mut LidarDriver,
         feed: &mut EmulatedLidar,
+        previous: &sonic_models::Scan,
     ) -> (ipc::Header, sonic_models::Scan) {
         let mut scan = sonic_models::Scan::default();
         let deadline = Instant::now() + Duration::from_secs(10);
@@ -483,9 +510,13 @@ mod tests {
                 if let Some(h) = feed.header(&meta).unwrap() {
                     return (h, scan);
                 }
+                // A revolution the node does not publish is empty or repeats the step it read.
+                let ranges =
+                    |s: &sonic_models::Scan| s.points.iter().map(|p| p.range_m).collect::<Vec<_>>();
                 assert!(
-                    scan.points.iter().all(|p| p.range_m == 0.0),
-                    "a dropped revolution had returns"
+                    scan.points.iter().all(|p| p.range_m == 0.0)
+                        || ranges(&scan) == ranges(previous),
+                    "a dropped revolution had returns of another step"
                 );
             }
         }
@@ -499,6 +530,7 @@ mod tests {
         let mut emulated = EmulatedLidar::spawn(&laser).unwrap();
         let mut driver = LidarDriver::spawn(emulated.driver_config()).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(1);
+        let mut previous = sonic_models::Scan::default();
         for (k, people) in [
             [person(2.0, 0.5), person(-1.0, 3.0)],
             [person(0.5, -2.0), person(4.0, 4.0)],
@@ -516,7 +548,7 @@ mod tests {
                 reserved: 0,
             };
             emulated.post(header, &sent);
-            let (got_header, got) = next_step(&mut driver, &mut emulated);
+            let (got_header, got) = next_step(&mut driver, &mut emulated, &previous);
             assert_eq!(got_header, header);
             // One sample per beam, on the beam's bearing, the range to the quarter millimetre.
             assert_eq!(got.points.len(), sent.points.len());
@@ -543,6 +575,7 @@ mod tests {
                     assert_eq!((p.range_m, p.quality), (0.0, 0));
                 }
             }
+            previous = got;
         }
     }
 }

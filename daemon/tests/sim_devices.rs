@@ -8,9 +8,9 @@ use std::process::Command;
 
 use common::{SONICD, numbers, private_ipc, run_sim};
 
-/// One device run at a time: the emulated LiDAR turns at a fixed rate, and a lidar node starved
-/// of CPU by a parallel run misses a revolution, which the run reports as an error (it never
-/// mislabels a scan).
+/// One device run at a time: the emulated LiDAR turns at a fixed rate, so that a parallel run
+/// would only slow both (a lidar node that misses a revolution gets the step's scan again on the
+/// next one).
 static ONE_AT_A_TIME: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn sim(tag: &str, args: &[&str]) -> (String, String) {

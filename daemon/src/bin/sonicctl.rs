@@ -106,9 +106,12 @@ fn check(cmd: &Cmd, cfg: &Config) -> Result<(), Refused> {
         Cmd::Teleop { vx, vy }
             if f64::from(vx.hypot(vy))
                 .partial_cmp(&speed)
-                .is_none_or(|o| o.is_gt()) => Err(Refused(format!(
-            "teleop ({vx}, {vy}) m/s: faster than robot.max_speed_mps = {speed} m/s"
-        ))),
+                .is_none_or(|o| o.is_gt()) =>
+        {
+            Err(Refused(format!(
+                "teleop ({vx}, {vy}) m/s: faster than robot.max_speed_mps = {speed} m/s"
+            )))
+        }
         _ => Ok(()),
     }
 }
