@@ -17,6 +17,7 @@ use sonic_models::{Pose2, Scan};
 use sonic_sim::Body;
 use sonic_sim::oracle::{Ego, plan_constant_velocity};
 use sonic_sim::orca::{Decider, Orca, OrcaConfig};
+use sonic_sim::world::Robot;
 
 use crate::config::Config;
 use crate::mode::{ModeState, Target};
@@ -477,11 +478,13 @@ impl DecisionCore {
                     .filter(|p| p.reported)
                     .map(move |p| planning.body(p));
                 let ego = Ego {
-                    pos: robot.pos,
-                    vel: robot.vel,
-                    goal: robot.goal,
-                    radius_m: self.planning.robot_radius_m,
-                    max_speed_mps: self.planning.max_speed_mps,
+                    robot: Robot {
+                        pos: robot.pos,
+                        vel: robot.vel,
+                        goal: robot.goal,
+                        radius_m: self.planning.robot_radius_m,
+                        v_pref_mps: self.planning.max_speed_mps,
+                    },
                     dt_s: self.planning.dt_s,
                 };
                 plan_constant_velocity(&ego, people, Some(preferred))

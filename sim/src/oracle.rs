@@ -24,7 +24,7 @@ use nalgebra::Vector2;
 
 use crate::Body;
 use crate::policy::{OrcaRobot, RobotPolicy};
-use crate::world::World;
+use crate::world::{Robot, World};
 
 /// Steps the planner looks ahead (2.5 s).
 const HORIZON: usize = 10;
@@ -62,32 +62,20 @@ type Crowd = heapless::Vec<(Vector2<f64>, f64), MAX_PEOPLE>;
 /// Steps of a crowd future: the current one and HORIZON + DANGER_WINDOW ahead.
 const FUTURE_STEPS: usize = HORIZON + DANGER_WINDOW + 1;
 
-/// The robot as the planner sees it.
+/// The robot as the planner sees it: its state (`v_pref_mps` is its maximum speed) and the
+/// decision period.
 #[derive(Clone, Copy, Debug)]
 pub struct Ego {
-    /// Position.
-    pub pos: Vector2<f64>,
-    /// Current velocity.
-    pub vel: Vector2<f64>,
-    /// Goal.
-    pub goal: Vector2<f64>,
-    /// Radius.
-    pub radius_m: f64,
-    /// Maximum speed.
-    pub max_speed_mps: f64,
+    /// The robot.
+    pub robot: Robot,
     /// Decision period.
     pub dt_s: f64,
 }
 
 impl Ego {
     fn of(world: &World) -> Self {
-        let r = world.robot();
         Self {
-            pos: r.pos,
-            vel: r.vel,
-            goal: r.goal,
-            radius_m: r.radius_m,
-            max_speed_mps: r.v_pref_mps,
+            robot: *world.robot(),
             dt_s: world.config().dt_s,
         }
     }
@@ -231,7 +219,7 @@ pub fn plan_constant_velocity(
     )
     .min_by(|a, b| a.0.total_cmp(&b.0))
     .map_or_else(Vector2::zeros, |(_, plan)| {
-        plan_velocity(plan, 0, ego.pos, ego)
+        plan_velocity(plan, 0, ego.robot.pos, ego)
     })
 }
 
@@ -244,16 +232,16 @@ fn scored<'a>(
     preferred: Option<(Vector2<f64>, f64)>,
     commitment: f64,
 ) -> impl Iterator<Item = (f64, Plan)> + 'a {
-    let change = move |plan: Plan| commitment * (plan.vel - ego.vel).norm() / ego.max_speed_mps;
+    let change =
+        move |plan: Plan| commitment * (plan.vel - ego.robot.vel).norm() / ego.robot.v_pref_mps;
     let preferred = preferred.into_iter().flat_map(move |(vel, steps)| {
         HOLDS.map(move |hold| {
             let plan = Plan { vel, hold };
             (score(plan, ego, crowd) - steps + change(plan), plan)
         })
     });
-    preferred.chain(
-        candidates(ego.max_speed_mps).map(move |p| (score(p, ego, crowd) + change(p), p)),
-    )
+    preferred
+        .chain(candidates(ego.robot.v_pref_mps).map(move |p| (score(p, ego, crowd) + change(p), p)))
 }
 
 /// Steps `clone` HORIZON + DANGER_WINDOW times with the robot action `action(k)` at step k, and
@@ -273,20 +261,20 @@ fn plan_velocity(plan: Plan, k: usize, pos: Vector2<f64>, ego: &Ego) -> Vector2<
     if k < plan.hold {
         return plan.vel;
     }
-    let to_goal = ego.goal - pos;
+    let to_goal = ego.robot.goal - pos;
     let dist = to_goal.norm();
     if dist == 0.0 {
         return Vector2::zeros();
     }
-    to_goal * (ego.max_speed_mps.min(dist / ego.dt_s) / dist)
+    to_goal * (ego.robot.v_pref_mps.min(dist / ego.dt_s) / dist)
 }
 
 /// The score of `plan` against the crowd's future (lower is better): a collision within the
 /// horizon scores above every safe plan, later collisions lower; a safe plan scores its estimated
 /// arrival step plus `DANGER_STEPS` per danger step.
 fn score(plan: Plan, ego: &Ego, crowd: &impl Index<usize, Output = Crowd>) -> f64 {
-    let danger_dist = ego.radius_m + DANGER_DIST_PAD;
-    let mut pos = ego.pos;
+    let danger_dist = ego.robot.radius_m + DANGER_DIST_PAD;
+    let mut pos = ego.robot.pos;
     let mut danger = 0.0;
     for k in 1..=HORIZON {
         let prev = pos;
@@ -295,7 +283,7 @@ fn score(plan: Plan, ego: &Ego, crowd: &impl Index<usize, Output = Crowd>) -> f6
             .iter()
             .zip(&crowd[k - 1])
             .any(|(&(h, hr), &(h0, _))| {
-                let min = ego.radius_m + hr + COLLISION_MARGIN_M;
+                let min = ego.robot.radius_m + hr + COLLISION_MARGIN_M;
                 // A respawned human jumps: its mid-step position means nothing.
                 let mid_valid = (h - h0).norm() < 1.0;
                 (pos - h).norm() < min
@@ -304,7 +292,7 @@ fn score(plan: Plan, ego: &Ego, crowd: &impl Index<usize, Output = Crowd>) -> f6
         if collides {
             return 1e6 - k as f64;
         }
-        if (pos - ego.goal).norm() < ego.radius_m {
+        if (pos - ego.robot.goal).norm() < ego.robot.radius_m {
             return k as f64 + DANGER_STEPS * danger;
         }
         let intrudes = (k + 1..=k + DANGER_WINDOW).any(|m| {
@@ -317,7 +305,7 @@ fn score(plan: Plan, ego: &Ego, crowd: &impl Index<usize, Output = Crowd>) -> f6
         }
     }
     HORIZON as f64
-        + (pos - ego.goal).norm() / (ego.max_speed_mps * ego.dt_s)
+        + (pos - ego.robot.goal).norm() / (ego.robot.v_pref_mps * ego.dt_s)
         + DANGER_STEPS * danger
 }
 
@@ -376,14 +364,14 @@ impl RobotPolicy for OracleRobot {
                 .min_by(|a, b| a.0.total_cmp(&b.0));
         }
         best.map_or_else(Vector2::zeros, |(_, plan)| {
-            plan_velocity(plan, 0, ego.pos, &ego)
+            plan_velocity(plan, 0, ego.robot.pos, &ego)
         })
     }
 }
 
 /// The velocities `plan` applies at steps 0..HORIZON from `ego`'s position.
 fn robot_path(plan: Plan, ego: &Ego) -> Vec<Vector2<f64>> {
-    let mut pos = ego.pos;
+    let mut pos = ego.robot.pos;
     (0..HORIZON)
         .map(|k| {
             let v = plan_velocity(plan, k, pos, ego);
@@ -396,7 +384,7 @@ fn robot_path(plan: Plan, ego: &Ego) -> Vec<Vector2<f64>> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::world::{Event, Human, Robot, WorldConfig};
+    use crate::world::{Event, Human, WorldConfig};
 
     fn human(pos: Vector2<f64>, goal: Vector2<f64>) -> Human {
         Human {
@@ -479,11 +467,13 @@ mod tests {
         };
         for side in [-1.0, 1.0] {
             let ego = Ego {
-                pos: Vector2::new(0.0, -4.0),
-                vel: Vector2::new(0.1 * side, 0.5),
-                goal: Vector2::new(0.0, 4.0),
-                radius_m: 0.3,
-                max_speed_mps: 1.0,
+                robot: Robot {
+                    pos: Vector2::new(0.0, -4.0),
+                    vel: Vector2::new(0.1 * side, 0.5),
+                    goal: Vector2::new(0.0, 4.0),
+                    radius_m: 0.3,
+                    v_pref_mps: 1.0,
+                },
                 dt_s: 0.25,
             };
             let v = plan_constant_velocity(&ego, std::iter::once(person), None);
