@@ -42,13 +42,13 @@ const _: () = assert!(MAX_TRACKS <= MAX_ASSIGN && crate::detect::MAX_DETECTIONS 
 /// Settings of the [`Tracker`].
 ///
 /// `max_age` and `min_hits` are the reference's (H.3: 8 and 4). The noise figures follow the
-/// paper's recipe (large measurement and position process noise to absorb detection jitter, small
-/// velocity process noise so velocities stay smooth, large initial velocity covariance since a new
-/// track's velocity is unknown), scaled to SI units for a position-only state; the reference's
-/// R = 10, Q = diag(2, 1), P0 = 10 diag(1, 1000) are in its box-state units. Chosen on the
-/// simulator (notes/models.md): R std 0.1 m is three times the detector's median error, and against
-/// the earlier R 0.08 / Q 0.02 / 1.0 / P0 1.5 these values raise MOTA from 0.81 to 0.86 and cut ID
-/// switches by a third at the same velocity error.
+/// paper's recipe (large position process noise to absorb detection jitter, large initial velocity
+/// covariance since a new track's velocity is unknown), scaled to SI units for a position-only
+/// state; the reference's R = 10, Q = diag(2, 1), P0 = 10 diag(1, 1000) are in its box-state units.
+/// The velocity process noise was chosen in closed loop (docs/perception.md): 5 (m/s)^2/s with R std
+/// 0.05 m lets a velocity follow a turn within a scan or two, and raises the stack's SR by 5-9
+/// points on three test seeds against the smoother 0.2 with R 0.1 m, which had the better MOTA
+/// (0.875 against 0.791) and half the ID switches.
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct TrackerConfig {
@@ -86,9 +86,9 @@ impl Default for TrackerConfig {
             min_hits: 4,
             min_detection_ratio: 0.9,
             gate_m: 1.0,
-            measurement_std_m: 0.1,
+            measurement_std_m: 0.05,
             position_noise_m2ps: 0.1,
-            velocity_noise_m2ps3: 0.2,
+            velocity_noise_m2ps3: 5.0,
             initial_position_std_m: 0.1,
             initial_velocity_std_mps: 2.0,
             max_dt_s: 1.0,

@@ -34,7 +34,7 @@ const DANGER_WINDOW: usize = 5;
 /// The nominal human radius of the danger test (sonic-reference C.3, J.8).
 const DANGER_DIST_PAD: f64 = 0.3;
 /// Arrival steps one danger step costs.
-const DANGER_STEPS: f64 = 3.0;
+const DANGER_STEPS: f64 = 6.0;
 /// Safety margin added to the collision distance, and checked at mid-step too (the world only
 /// tests collisions at whole steps, where a fast pair can already have crossed).
 const COLLISION_MARGIN_M: f64 = 0.05;

@@ -279,11 +279,11 @@ pub struct TrainConfig {
 impl Default for TrainConfig {
     /// Tuned for 2 CPU cores (docs/training.md): the compact network, 64 envs x 64 steps (learning
     /// is bound by the per-op cost of small batches: 64 envs give 2.4x the steps/s of 16), 8 epochs
-    /// of 4 mini-batches at lr 1e-3 falling linearly to 1e-4 over 1,474,560 steps, std 0.3, the
+    /// of 4 mini-batches at lr 1e-3 falling linearly to 1e-4 over 1,474,560 steps, std 0.1, the
     /// reference's lambda learning rate, and cloning the constant-velocity teacher: imitation
     /// weight 1000, held, so that the imitation term leads the shared trunk while the value heads,
     /// the cost critic and lambda learn as in PPO-Lagrangian (session 4's recipe in one run, with
-    /// session 5's lr schedule). docs/training.md says why.
+    /// session 5's lr schedule, and session 6's action std 0.1). docs/training.md says why.
     fn default() -> Self {
         let mut env = SonicEnvConfig::default();
         env.world.ground_truth_futures = false;
@@ -304,7 +304,7 @@ impl Default for TrainConfig {
                 cost_lr: 3e-4,
                 clip: 0.2,
                 cost_max_grad_norm: 0.5,
-                action_std: 0.3,
+                action_std: 0.1,
                 ..PpoConfig::paper()
             },
             lagrange: LagrangeConfig::default(),
