@@ -132,9 +132,9 @@ impl OracleRobot {
     /// The teacher of [`OracleRobot::teacher`] planning on the constant-velocity future of the
     /// visible humans, each as wide as the widest human (`humans.radius_max_m`), so that its labels
     /// depend only on what a student observes (positions and velocities, not radii); it keeps to
-    /// the side it is taking ([`plan_constant_velocity`]). 5 x 250 episodes: SR 95.5 % in
-    /// distribution (96.9 % with the true radii, but a student cloning that teacher collided more
-    /// than twice as often: docs/training.md).
+    /// the side it is taking ([`plan_constant_velocity`]). 5 x 250 episodes: SR 96.3 % in
+    /// distribution (96.9 % with the true radii and 3 steps per intrusion step, but a student
+    /// cloning that teacher collided more than twice as often: docs/training.md).
     pub fn constant_velocity_teacher() -> Self {
         Self {
             foresight: Foresight::ConstantVelocity,

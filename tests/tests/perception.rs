@@ -50,7 +50,7 @@ fn tracker_and_predictor_figures_hold() {
         );
         let idsw_rate = t.id_switches as f64 / t.ground_truth as f64;
         assert!(
-            idsw_rate <= 0.025,
+            idsw_rate <= 0.03,
             "{name}: {} ID switches in {}",
             t.id_switches,
             t.ground_truth
@@ -67,8 +67,10 @@ fn tracker_and_predictor_figures_hold() {
     }
 }
 
-/// Lowest MOTA accepted (see notes/models.md for the measured value and what limits it).
-const MOTA_MIN: f64 = 0.8;
+/// Lowest MOTA accepted. `perception-report` measures 0.79-0.80 since session 6 (0.875 before): the
+/// tracker's velocity follows a turn within a scan or two, which the closed loop gains 5-9 points of
+/// SR from, at the price of noisier velocities and more ID switches (docs/perception.md).
+const MOTA_MIN: f64 = 0.75;
 
 #[test]
 fn dtaci_covers_about_ninety_percent_on_the_true_state() {

@@ -225,6 +225,12 @@ pub struct ImitationConfig {
     pub coef: f64,
     /// Environment steps after which the weight is 0.
     pub decay_steps: u64,
+    /// Extra weight of a state's imitation term where a visible person is close: the term is
+    /// scaled by 1 + `near_weight` x (1 - d / `near_m`) for the nearest surface distance d below
+    /// `near_m` (most labelled states are open ground, where any fit drives well).
+    pub near_weight: f64,
+    /// Surface distance below which a person raises the weight.
+    pub near_m: f64,
 }
 
 impl Default for ImitationConfig {
@@ -233,6 +239,8 @@ impl Default for ImitationConfig {
             expert: Expert::None,
             coef: 0.0,
             decay_steps: 0,
+            near_weight: 0.0,
+            near_m: 1.0,
         }
     }
 }
@@ -244,6 +252,11 @@ impl ImitationConfig {
             return 0.0;
         }
         self.coef * (1.0 - steps as f64 / self.decay_steps as f64)
+    }
+
+    /// The weight of one state's imitation term, the nearest visible person `surface_m` away.
+    pub fn state_weight(&self, surface_m: f64) -> f64 {
+        1.0 + self.near_weight * (1.0 - surface_m / self.near_m).clamp(0.0, 1.0)
     }
 }
 
@@ -283,7 +296,8 @@ impl Default for TrainConfig {
     /// reference's lambda learning rate, and cloning the constant-velocity teacher: imitation
     /// weight 1000, held, so that the imitation term leads the shared trunk while the value heads,
     /// the cost critic and lambda learn as in PPO-Lagrangian (session 4's recipe in one run, with
-    /// session 5's lr schedule, and session 6's action std 0.1). docs/training.md says why.
+    /// session 5's lr schedule, and session 6's action std 0.1 and imitation weighted up to 5x within 1 m
+    /// of a person). docs/training.md says why.
     fn default() -> Self {
         let mut env = SonicEnvConfig::default();
         env.world.ground_truth_futures = false;
@@ -312,6 +326,8 @@ impl Default for TrainConfig {
                 expert: Expert::CvTeacher,
                 coef: 1000.0,
                 decay_steps: 1_000_000_000,
+                near_weight: 4.0,
+                near_m: 1.0,
             },
             checkpoint_every: 20,
             env,
@@ -398,6 +414,13 @@ impl TrainConfig {
             ("lagrange.lr", self.lagrange.lr, 0.0, 10.0),
             ("lagrange.cost_limit", self.lagrange.cost_limit, 0.0, 1e6),
             ("penalty_coef", self.penalty_coef, 0.0, 1e6),
+            (
+                "imitation.near_weight",
+                self.imitation.near_weight,
+                0.0,
+                1e6,
+            ),
+            ("imitation.near_m", self.imitation.near_m, 1e-3, 100.0),
         ] {
             if !(v.is_finite() && v >= lo && v <= hi) {
                 return Err(bad(field, v, format!("a finite number in [{lo}, {hi}]")));
@@ -445,6 +468,7 @@ mod tests {
             expert: Expert::Orca,
             coef: 2.0,
             decay_steps: 100,
+            ..ImitationConfig::default()
         };
         assert_eq!(c.weight(0), 2.0);
         assert_eq!(c.weight(50), 1.0);
@@ -455,6 +479,19 @@ mod tests {
             ..c
         };
         assert_eq!(none.weight(0), 0.0);
+    }
+
+    #[test]
+    fn a_close_person_raises_a_states_imitation_weight_linearly() {
+        let mut c = ImitationConfig::default();
+        assert_eq!(c.state_weight(0.0), 1.0);
+        c.near_weight = 4.0;
+        c.near_m = 1.0;
+        assert_eq!(c.state_weight(-0.1), 5.0);
+        assert_eq!(c.state_weight(0.0), 5.0);
+        assert!((c.state_weight(0.75) - 2.0).abs() < 1e-12);
+        assert_eq!(c.state_weight(1.0), 1.0);
+        assert_eq!(c.state_weight(f64::INFINITY), 1.0);
     }
 
     #[test]

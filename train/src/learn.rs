@@ -55,6 +55,8 @@ pub struct MiniBatch {
     pub cost_returns: Vec<f32>,
     /// The expert's velocity at each state.
     pub expert: Vec<[f32; 2]>,
+    /// The weight of each state's imitation term ([`crate::config::ImitationConfig::state_weight`]).
+    pub expert_weight: Vec<f32>,
 }
 
 impl MiniBatch {
@@ -160,9 +162,10 @@ pub fn fast_step(
             dvalue[i] = k.value_coef * dv * inv;
             if k.imitation > 0.0 {
                 let d = [m[0] - mb.expert[i][0], m[1] - mb.expert[i][1]];
-                sums[2] += f64::from(d[0] * d[0] + d[1] * d[1]);
+                let w = mb.expert_weight[i];
+                sums[2] += f64::from(w * (d[0] * d[0] + d[1] * d[1]));
                 for c in 0..2 {
-                    dmean[2 * i + c] += k.imitation * 2.0 * d[c] * inv;
+                    dmean[2 * i + c] += k.imitation * 2.0 * w * d[c] * inv;
                 }
             }
             sums[3] += f64::from((ratio - 1.0) - log_ratio);
@@ -249,7 +252,8 @@ pub fn burn_step(
     let mut imitation = 0.0;
     if k.imitation > 0.0 {
         let d = heads.mean - pairs(&mb.expert);
-        let l: Tensor<1> = (d.clone() * d).sum_dim(1).reshape([n]).mean();
+        let l: Tensor<1> =
+            ((d.clone() * d).sum_dim(1).reshape([n]) * col(&mb.expert_weight)).mean();
         imitation = scalar(l.clone());
         loss = loss + l * k.imitation;
     }
@@ -318,6 +322,7 @@ mod tests {
             mb.returns.push(f(1.0));
             mb.cost_returns.push(f(1.0));
             mb.expert.push([f(1.0), f(1.0)]);
+            mb.expert_weight.push(1.0 + f(1.0).abs());
         }
         mb.h0 = (0..envs * cfg.gru).map(|_| f(0.8)).collect();
         mb

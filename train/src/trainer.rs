@@ -24,7 +24,7 @@ use serde::{Deserialize, Serialize};
 use sonic_models::observation::OBS_LEN;
 use sonic_sim::policy::RobotPolicy;
 use sonic_sim::sonic_env::{EnvError, SonicEnv};
-use sonic_sim::world::Event;
+use sonic_sim::world::{Event, World};
 
 use crate::config::{ConfigError, TrainConfig, Variant};
 use crate::fastnet::{self, CpuClock};
@@ -254,6 +254,8 @@ struct Rollout {
     dones: Vec<bool>,
     /// The expert's velocity at each state (zeros without an expert).
     expert: Vec<[f64; 2]>,
+    /// The weight of each state's imitation term.
+    expert_weight: Vec<f64>,
     h0: Vec<f32>,
 }
 
@@ -632,6 +634,7 @@ impl Trainer {
             costs: Vec::with_capacity(e * t_len),
             dones: Vec::with_capacity(e * t_len),
             expert: Vec::with_capacity(e * t_len),
+            expert_weight: Vec::with_capacity(e * t_len),
             h0: self
                 .slots
                 .iter()
@@ -680,6 +683,7 @@ impl Trainer {
                 ro.costs.push(r.cost);
                 ro.dones.push(r.finished.is_some());
                 ro.expert.push(r.expert);
+                ro.expert_weight.push(r.expert_weight);
                 if let Some(stat) = r.finished {
                     self.episodes.push_back(stat);
                     self.episodes_total += 1;
@@ -753,6 +757,7 @@ impl Trainer {
                     returns: f32s(ret_r),
                     cost_returns: f32s(ret_c),
                     expert: pairs(&ro.expert),
+                    expert_weight: f32s(&ro.expert_weight),
                 };
                 let mut out = match self.learner {
                     Learner::Fast => learn::fast_step(
@@ -990,6 +995,7 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
 struct StepResult {
     action: [f64; 2],
     expert: [f64; 2],
+    expert_weight: f64,
     logp: f64,
     reward: f64,
     cost: f64,
@@ -1009,6 +1015,17 @@ fn start_episode(slot: &mut Slot, cfg: &TrainConfig, env: usize) {
     if let Some(e) = slot.expert.as_mut() {
         e.reset();
     }
+}
+
+/// The surface distance from the robot to the nearest visible human (infinite with none).
+fn nearest_surface_m(world: &World) -> f64 {
+    let robot = world.robot();
+    world
+        .humans()
+        .iter()
+        .filter(|h| h.visible)
+        .map(|h| (h.pos - robot.pos).norm() - h.radius_m - robot.radius_m)
+        .fold(f64::INFINITY, f64::min)
 }
 
 /// Samples an action around `mean`, steps the env, and resets it when the episode ends; with
@@ -1035,6 +1052,9 @@ fn step_slot(
         }
         None => [0.0; 2],
     };
+    let expert_weight = cfg
+        .imitation
+        .state_weight(nearest_surface_m(slot.env.world()));
     let out = slot.env.step(Vector2::new(action[0], action[1]));
     slot.state.actions.push(action);
     slot.state.mask = 1.0;
@@ -1076,6 +1096,7 @@ fn step_slot(
     StepResult {
         action,
         expert,
+        expert_weight,
         logp,
         reward,
         cost,

@@ -48,6 +48,9 @@ fn imitation_pulls_the_mean_towards_the_expert_then_stops() {
         expert: Expert::Orca,
         coef: 10.0,
         decay_steps: 10 * steps_per_update,
+        // States near people weigh more (the weights reach the learner).
+        near_weight: 2.0,
+        near_m: 1.0,
     };
     let mut t = Trainer::new(&cfg).unwrap();
     let rows: Vec<_> = (0..12).map(|_| t.update().unwrap()).collect();
