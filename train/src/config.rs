@@ -296,8 +296,8 @@ impl Default for TrainConfig {
     /// reference's lambda learning rate, and cloning the constant-velocity teacher: imitation
     /// weight 1000, held, so that the imitation term leads the shared trunk while the value heads,
     /// the cost critic and lambda learn as in PPO-Lagrangian (session 4's recipe in one run, with
-    /// session 5's lr schedule, and session 6's action std 0.1 and imitation weighted up to 5x within 1 m
-    /// of a person). docs/training.md says why.
+    /// session 5's lr schedule, and session 6's action std 0.1 and imitation weighted up to 5x
+    /// within 1 m of a person). docs/training.md says why.
     fn default() -> Self {
         let mut env = SonicEnvConfig::default();
         env.world.ground_truth_futures = false;

@@ -55,7 +55,8 @@ pub struct MiniBatch {
     pub cost_returns: Vec<f32>,
     /// The expert's velocity at each state.
     pub expert: Vec<[f32; 2]>,
-    /// The weight of each state's imitation term ([`crate::config::ImitationConfig::state_weight`]).
+    /// The weight of each state's imitation term
+    /// ([`crate::config::ImitationConfig::state_weight`]).
     pub expert_weight: Vec<f32>,
 }
 

@@ -75,8 +75,8 @@ impl NetConfig {
         mlp: 64,
     };
 
-    /// Every width of `compact` doubled (the attention's 4 heads kept): about 4x its learning time
-    /// per step (docs/training.md); the shipped policy's network since session 5.
+    /// Every width of `compact` doubled (the attention's 4 heads kept): about 2.5x its time per
+    /// step (docs/training.md, run F1).
     pub const WIDE: NetConfig = NetConfig {
         robot: 128,
         embed1: 128,

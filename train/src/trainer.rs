@@ -254,7 +254,7 @@ struct Rollout {
     dones: Vec<bool>,
     /// The expert's velocity at each state (zeros without an expert).
     expert: Vec<[f64; 2]>,
-    /// The weight of each state's imitation term.
+    /// The weight of each state's imitation term (1 without an expert).
     expert_weight: Vec<f64>,
     h0: Vec<f32>,
 }
@@ -1029,7 +1029,8 @@ fn nearest_surface_m(world: &World) -> f64 {
 }
 
 /// Samples an action around `mean`, steps the env, and resets it when the episode ends; with
-/// `label`, the expert's velocity at the state before the step comes back too.
+/// `label`, the expert's velocity at the state before the step and its imitation weight come back
+/// too.
 fn step_slot(
     slot: &mut Slot,
     cfg: &TrainConfig,
@@ -1045,16 +1046,15 @@ fn step_slot(
     let action = [mean[0] + std * noise[0], mean[1] + std * noise[1]];
     // The log-prob is that of the unclipped sample (E "Action distribution"); the world clips.
     let logp = ppo::gaussian_log_prob(&action, &mean, std);
-    let expert = match slot.expert.as_mut().filter(|_| label) {
+    let (expert, expert_weight) = match slot.expert.as_mut().filter(|_| label) {
         Some(e) => {
-            let v = e.act(slot.env.world());
-            [v.x, v.y]
+            let world = slot.env.world();
+            let v = e.act(world);
+            let weight = cfg.imitation.state_weight(nearest_surface_m(world));
+            ([v.x, v.y], weight)
         }
-        None => [0.0; 2],
+        None => ([0.0; 2], 1.0),
     };
-    let expert_weight = cfg
-        .imitation
-        .state_weight(nearest_surface_m(slot.env.world()));
     let out = slot.env.step(Vector2::new(action[0], action[1]));
     slot.state.actions.push(action);
     slot.state.mask = 1.0;
