@@ -93,7 +93,7 @@ fn main() -> anyhow::Result<()> {
         let scan = sim.scan();
         let decision = chain.time(keep, || {
             perception.time(keep, || stack.perceive(scan, &odom));
-            prediction.time(keep, || stack.predict());
+            prediction.time(keep, || stack.predict().unwrap());
             decision_onnx.time(keep, || onnx.step(now_ns, &stack.predictions, &odom))
         });
         anyhow::ensure!(

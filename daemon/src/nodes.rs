@@ -11,7 +11,7 @@ use sonic_models::observation::{
 };
 use sonic_models::pipeline::PerceptionConfig;
 use sonic_models::policy::{OnnxPolicy, PolicyInput, PolicyOutput};
-use sonic_models::predict::{ConstantVelocity, PersonPrediction, PredictionSet, Predictor};
+use sonic_models::predict::{PersonPrediction, PredictionSet, Predictor, PredictorStage};
 use sonic_models::track::{Track, TrackSet, Tracker};
 use sonic_models::{Pose2, Scan};
 use sonic_sim::Body;
@@ -173,7 +173,7 @@ impl PerceptionCore {
 
 /// Predict and size the uncertainty (the prediction node).
 pub struct PredictionCore {
-    predictor: ConstantVelocity,
+    predictor: PredictorStage,
     dtaci: DtAci,
     tracks: TrackSet,
     predictions: PredictionSet,
@@ -187,7 +187,7 @@ impl PredictionCore {
     /// Builds the predictor and DtACI.
     pub fn new(cfg: &PerceptionConfig) -> Result<Self, sonic_models::Error> {
         Ok(Self {
-            predictor: ConstantVelocity::new(&cfg.predictor)?,
+            predictor: PredictorStage::new(&cfg.predictor)?,
             dtaci: DtAci::new(&cfg.dtaci)?,
             tracks: TrackSet::default(),
             predictions: PredictionSet::default(),
@@ -198,10 +198,21 @@ impl PredictionCore {
         })
     }
 
-    /// One set of tracks.
-    pub fn step(&mut self, tracks: &ipc::Tracks, out: &mut ipc::Predictions) {
+    /// The predictor's identity (what a policy must have been trained with).
+    pub fn predictor_id(&self) -> &str {
+        self.predictor.id()
+    }
+
+    /// One set of tracks. A learned predictor's failure is the error, and `out` is left as it was:
+    /// nothing is to be published, so that the supervisor stops the robot on stale predictions.
+    pub fn step(
+        &mut self,
+        tracks: &ipc::Tracks,
+        out: &mut ipc::Predictions,
+    ) -> Result<(), sonic_models::Error> {
         if tracks.header.epoch != self.epoch {
             self.epoch = tracks.header.epoch;
+            self.predictor.reset();
             self.dtaci
                 .reset(self.seed.wrapping_add(u64::from(self.epoch)));
         }
@@ -217,7 +228,7 @@ impl PredictionCore {
                 reported: t.reported != 0,
             });
         }
-        self.predictor.step(&self.tracks, &mut self.predictions);
+        self.predictor.step(&self.tracks, &mut self.predictions)?;
         self.dtaci.step(&self.predictions, &mut self.radii);
         self.seq += 1;
         out.header = derived(&tracks.header, self.seq, tracks.header.stamp_ns);
@@ -238,6 +249,7 @@ impl PredictionCore {
                 uncertainty_m: radii.map(|r| r as f32),
             };
         }
+        Ok(())
     }
 }
 

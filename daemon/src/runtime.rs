@@ -281,9 +281,13 @@ pub fn prediction(ctx: &Ctx) -> anyhow::Result<()> {
         let mut result = Ok(());
         tracks.drain(|t| {
             let start = Instant::now();
-            core.step(t, &mut preds);
+            let stepped = core.step(t, &mut preds);
             lat.record(start);
-            result = out.publish(&preds);
+            match stepped {
+                Ok(()) => result = out.publish(&preds),
+                // Nothing goes out: the supervisor stops the robot on stale predictions.
+                Err(e) => tracing::error!("prediction: {e}; these tracks are dropped"),
+            }
         })?;
         result?;
         heartbeat(
@@ -296,7 +300,8 @@ pub fn prediction(ctx: &Ctx) -> anyhow::Result<()> {
     })
 }
 
-/// Loads the configured planner: the ONNX policy (its dt wins) or the stand-in planner.
+/// Loads the configured planner: the ONNX policy (its dt wins) or the stand-in planner. A policy
+/// trained with another predictor than `perception.predictor` is refused.
 pub fn planner(cfg: &Config) -> anyhow::Result<(Planner, f64)> {
     if cfg.policy.model.is_empty() {
         let planner = match cfg.policy.planner {
@@ -307,6 +312,11 @@ pub fn planner(cfg: &Config) -> anyhow::Result<(Planner, f64)> {
     }
     let path = PathBuf::from(&cfg.policy.model);
     let policy = sonic_models::policy::OnnxPolicy::load(&path)
+        .with_context(|| format!("policy.model = {}", path.display()))?;
+    let predictor = sonic_models::predict::predictor_id(&cfg.perception.predictor)
+        .context("perception.predictor.model")?;
+    policy
+        .check_predictor(&path, &predictor)
         .with_context(|| format!("policy.model = {}", path.display()))?;
     let dt = policy.metadata().dt_s;
     Ok((Planner::Onnx(Box::new(policy)), dt))

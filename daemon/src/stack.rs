@@ -90,8 +90,10 @@ impl Stack {
     /// A scan with the odometry of its time: perception, prediction and the decision made from it.
     pub fn scan(&mut self, scan: &ipc::Scan, odom: &ipc::Odometry) -> &ipc::Decision {
         self.perceive(scan, odom);
-        self.predict();
-        self.decide(scan.header.stamp_ns, odom)
+        if self.predict().is_ok() {
+            self.decide(scan.header.stamp_ns, odom);
+        }
+        &self.decided
     }
 
     /// The perception core on a scan with the odometry of its time.
@@ -152,10 +154,15 @@ impl Stack {
         self.supervisor.on_tracks(&self.tracks);
     }
 
-    /// The prediction core on the current tracks.
-    pub fn predict(&mut self) {
-        self.prediction.step(&self.tracks, &mut self.predictions);
+    /// The prediction core on the current tracks. On a learned predictor's failure nothing new is
+    /// predicted or decided, as in the prediction node: the supervisor stops the robot once the
+    /// predictions are stale.
+    pub fn predict(&mut self) -> Result<(), sonic_models::Error> {
+        self.prediction
+            .step(&self.tracks, &mut self.predictions)
+            .inspect_err(|e| tracing::error!("prediction: {e}; these tracks are dropped"))?;
         self.supervisor.on_predictions(&self.predictions);
+        Ok(())
     }
 
     /// The decision core at `now_ns` on the current predictions.
@@ -406,8 +413,9 @@ pub fn step_as(
     let odom = sim.odom();
     let (scan, truth) = sim.scan_and_truth();
     stack.perceive_as(perception, scan, &odom, &truth);
-    stack.predict();
-    stack.decide(scan.header.stamp_ns, &odom);
+    if stack.predict().is_ok() {
+        stack.decide(scan.header.stamp_ns, &odom);
+    }
     for _ in 0..sim.ticks_per_step() {
         let odom = sim.odom();
         let cmd = stack.control(sim.now_ns(), &odom);

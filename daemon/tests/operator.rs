@@ -328,3 +328,50 @@ fn sigint_during_sim_prints_the_episodes_that_ended() {
         "{rest:?}"
     );
 }
+
+#[test]
+fn a_policy_is_refused_beside_a_predictor_it_was_not_trained_with() {
+    let assets = Path::new(env!("CARGO_MANIFEST_DIR")).join("../models/assets");
+    let (cv_policy, gst_policy, gst) = (
+        assets.join("sonic-cv-s42.onnx"),
+        assets.join("sonic-gst-s42.onnx"),
+        assets.join("gst-s42.onnx"),
+    );
+    let dir = temp_dir("op-predictor");
+    let file = dir.join("sonicd.toml");
+    let check = |policy: &Path, predictor: Option<&Path>| {
+        let mut text = format!("[policy]\nmodel = {:?}\n", policy.display().to_string());
+        if let Some(p) = predictor {
+            text += &format!(
+                "[perception.predictor]\nmodel = {:?}\n",
+                p.display().to_string()
+            );
+        }
+        std::fs::write(&file, text).unwrap();
+        sonicd_quick(&["check-config", "--config", file.to_str().unwrap()])
+    };
+    // Each policy with its own predictor starts.
+    for (policy, predictor) in [(&cv_policy, None), (&gst_policy, Some(gst.as_path()))] {
+        let out = check(policy, predictor);
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+    }
+    // Crossed, both are refused, naming the key and the two predictors.
+    assert_refused(
+        &check(&cv_policy, Some(&gst)),
+        &["sonic.predictor", "constant-velocity", "gst:"],
+    );
+    assert_refused(
+        &check(&gst_policy, None),
+        &["sonic.predictor", "constant-velocity", "gst:"],
+    );
+    // A predictor file that is not there is named.
+    assert_refused(
+        &check(&cv_policy, Some(&dir.join("none.onnx"))),
+        &["none.onnx"],
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -53,7 +53,7 @@ fn main() {
                 laser_pose: Pose2::default(),
                 robot: RobotState::default(),
             };
-            chain.step(black_box(&input), &mut out);
+            chain.step(black_box(&input), &mut out).unwrap();
         }
     });
     println!(

@@ -1,5 +1,5 @@
 //! Per-stage and whole-chain timings with 20 people and a 360-point scan (issue 3 goals, one core:
-//! DtACI < 5 us per tick, the chain < 100 us per tick).
+//! DtACI < 5 us per tick, the chain < 100 us per tick; issue 13: the learned predictor < 300 us).
 
 mod common;
 
@@ -42,7 +42,7 @@ fn record(scans: &[Scan]) -> Recorded {
             laser_pose: Pose2::default(),
             robot: RobotState::default(),
         };
-        chain.step(&input, &mut out);
+        chain.step(&input, &mut out).unwrap();
         rec.detections.push(out.detections.clone());
         rec.tracks.push(out.tracks.clone());
         rec.predictions.push(out.predictions.clone());
@@ -84,7 +84,23 @@ fn stages(c: &mut Criterion) {
     let mut predictor = ConstantVelocity::new(&PredictorConfig::default()).unwrap();
     let mut preds = PredictionSet::default();
     c.bench_function("predict_cv_20_people", |b| {
-        b.iter(|| predictor.step(black_box(&rec.tracks[next()]), &mut preds))
+        b.iter(|| {
+            predictor
+                .step(black_box(&rec.tracks[next()]), &mut preds)
+                .unwrap()
+        })
+    });
+
+    // The shipped learned predictor on 20 people, every one with a full history after warm-up.
+    let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/gst-s42.onnx");
+    let mut gst = sonic_models::gst::GstPredictor::load(&model, common::DT_S).unwrap();
+    let frames = common::track_frames(&mut common::walkers());
+    let mut k = 0;
+    c.bench_function("predict_gst_20_people", |b| {
+        b.iter(|| {
+            k = (k + 1) % frames.len();
+            gst.step(black_box(&frames[k]), &mut preds).unwrap()
+        })
     });
 
     // DtACI: 20 people, all measured every tick, all 5 horizons scored (steady state).
@@ -135,7 +151,7 @@ fn stages(c: &mut Criterion) {
                 laser_pose: Pose2::default(),
                 robot,
             };
-            chain.step(black_box(&input), &mut out);
+            chain.step(black_box(&input), &mut out).unwrap();
             t += 1;
         })
     });

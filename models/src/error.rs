@@ -1,5 +1,6 @@
-//! The one error type of the stages: a config value that is out of range. Stages validate their
-//! config once in `new`; `step` cannot fail.
+//! The one error type of the stages: a config value that is out of range, a model file that cannot
+//! be used, or a learned stage that failed while running. Stages validate their config once in
+//! `new`; only a learned stage's `step` can fail.
 
 /// A config value outside its allowed range: names the field, the value and what is allowed.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -13,6 +14,22 @@ pub enum Error {
         value: f64,
         /// The allowed range or set, in words.
         expected: &'static str,
+    },
+    /// A model file (a learned predictor) could not be read, or it does not fit this build.
+    #[error("predictor model {path}: {message}")]
+    Model {
+        /// The file.
+        path: String,
+        /// What is wrong.
+        message: String,
+    },
+    /// A learned stage failed while running: tract's error, or a non-finite output.
+    #[error("{stage}: {message}")]
+    Run {
+        /// The stage.
+        stage: &'static str,
+        /// What went wrong.
+        message: String,
     },
 }
 

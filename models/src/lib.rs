@@ -3,7 +3,7 @@
 //!
 //! Data flow (one tick): [`Scan`] -> [`detect::GeometricDetector`] (laser frame) ->
 //! [`detect::DetectionSet::transform`] (world frame) -> [`track::Tracker`] ->
-//! [`predict::ConstantVelocity`] -> [`dtaci::DtAci`] -> [`observation::ObservationBuilder`] (policy
+//! [`predict::PredictorStage`] (constant velocity or [`gst`]) -> [`dtaci::DtAci`] -> [`observation::ObservationBuilder`] (policy
 //! input) and [`cost::IntrusionCost`] (trainer); the policy's action goes through
 //! [`actuation::Actuator`] to the wheels.
 
@@ -13,6 +13,7 @@ pub mod detect;
 pub mod dtaci;
 pub mod error;
 pub mod frames;
+pub mod gst;
 pub mod hungarian;
 pub mod observation;
 pub mod pipeline;

@@ -12,11 +12,11 @@ use crate::frames::Pose2;
 use crate::observation::{
     Observation, ObservationBuilder, ObservationConfig, ObservationInput, RobotState,
 };
-use crate::predict::{ConstantVelocity, PredictionSet, Predictor, PredictorConfig};
+use crate::predict::{PredictionSet, Predictor, PredictorConfig, PredictorStage};
 use crate::track::{TrackSet, Tracker, TrackerConfig};
 
 /// Settings of every perception stage (one section each).
-#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PerceptionConfig {
     /// Person detector.
@@ -64,7 +64,7 @@ pub struct PerceptionOutput {
 pub struct Perception {
     detector: GeometricDetector,
     tracker: Tracker,
-    predictor: ConstantVelocity,
+    predictor: PredictorStage,
     dtaci: DtAci,
     observation: ObservationBuilder,
 }
@@ -75,7 +75,7 @@ impl Perception {
         Ok(Self {
             detector: GeometricDetector::new(&config.detector)?,
             tracker: Tracker::new(&config.tracker)?,
-            predictor: ConstantVelocity::new(&config.predictor)?,
+            predictor: PredictorStage::new(&config.predictor)?,
             dtaci: DtAci::new(&config.dtaci)?,
             observation: ObservationBuilder::new(&config.observation)?,
         })
@@ -84,6 +84,7 @@ impl Perception {
     /// New episode: forgets tracks and DtACI state, reseeds the expert draws.
     pub fn reset(&mut self, seed: u64) {
         self.tracker.reset();
+        self.predictor.reset();
         self.dtaci.reset(seed);
     }
 
@@ -92,13 +93,23 @@ impl Perception {
         &self.dtaci
     }
 
-    /// Runs one tick.
-    pub fn step(&mut self, input: &PerceptionInput<'_>, out: &mut PerceptionOutput) {
+    /// The predictor stage (its identity).
+    pub fn predictor(&self) -> &PredictorStage {
+        &self.predictor
+    }
+
+    /// Runs one tick. A learned predictor's failure is returned after the tracks are out; the
+    /// predictions, radii and observation are then those of an empty crowd and must not be used.
+    pub fn step(
+        &mut self,
+        input: &PerceptionInput<'_>,
+        out: &mut PerceptionOutput,
+    ) -> Result<(), Error> {
         self.detector.step(input.scan, &mut out.detections_laser);
         out.detections_laser
             .transform(&input.laser_pose, &mut out.detections);
         self.tracker.step(&out.detections, &mut out.tracks);
-        self.predictor.step(&out.tracks, &mut out.predictions);
+        let predicted = self.predictor.step(&out.tracks, &mut out.predictions);
         self.dtaci.step(&out.predictions, &mut out.radii);
         let obs_in = ObservationInput {
             robot: input.robot,
@@ -106,6 +117,7 @@ impl Perception {
             radii: &out.radii,
         };
         self.observation.step(&obs_in, &mut out.observation);
+        predicted
     }
 }
 

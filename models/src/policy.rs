@@ -95,6 +95,9 @@ pub mod keys {
     pub const STEPS: &str = "sonic.steps";
     /// Training seed.
     pub const SEED: &str = "sonic.seed";
+    /// The predictor the policy was trained with ([`crate::predict::predictor_id`]); a file
+    /// without it was trained with constant velocity.
+    pub const PREDICTOR: &str = "sonic.predictor";
 }
 
 /// One tick's input.
@@ -200,6 +203,31 @@ impl OnnxPolicy {
     /// The training facts of the file.
     pub fn metadata(&self) -> &PolicyMetadata {
         &self.meta
+    }
+
+    /// The predictor the policy was trained with (constant velocity where the file names none).
+    pub fn predictor(&self) -> &str {
+        self.meta
+            .all
+            .get(keys::PREDICTOR)
+            .map_or(crate::predict::CONSTANT_VELOCITY_ID, String::as_str)
+    }
+
+    /// Refuses a pipeline whose predictor (`configured`, its identity) is not the one the policy
+    /// was trained with: its observations would come from another distribution.
+    pub fn check_predictor(&self, path: &Path, configured: &str) -> Result<(), PolicyError> {
+        if self.predictor() == configured {
+            return Ok(());
+        }
+        Err(PolicyError::Metadata {
+            path: path.display().to_string(),
+            key: keys::PREDICTOR,
+            found: Some(self.predictor().to_owned()),
+            expected: format!(
+                "{configured}, the configured predictor (set perception.predictor.model to the \
+                 file the policy was trained with)"
+            ),
+        })
     }
 
     /// The current recurrent state.

@@ -2,13 +2,16 @@
 //!
 //! The [`Predictor`] trait takes the live tracks and writes [`PRED_STEPS`] future positions per
 //! person; [`ConstantVelocity`] implements the paper's constant-velocity predictor
-//! p_{h,k} = p_h + k dt v_h, k = 1..K (K = 5, dt = 0.25 s). A learned predictor (GST as ONNX) will
-//! implement the same trait.
+//! p_{h,k} = p_h + k dt v_h, k = 1..K (K = 5, dt = 0.25 s), [`crate::gst::GstPredictor`] the
+//! learned one. [`PredictorStage`] is the one a config selects.
+
+use std::path::PathBuf;
 
 use nalgebra::Vector2;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, check_range};
+use crate::gst::GstPredictor;
 use crate::track::{MAX_TRACKS, TrackSet};
 
 /// Number of predicted steps K (sonic-reference A.1: 5 steps, 0.25 s apart).
@@ -42,21 +45,92 @@ pub struct PredictionSet {
 
 /// A trajectory predictor: tracks in, K future positions per track out.
 pub trait Predictor {
-    /// Predicts every track of `tracks` into `out` (cleared first, same order as the tracks).
-    fn step(&mut self, tracks: &TrackSet, out: &mut PredictionSet);
+    /// Predicts every track of `tracks` into `out` (cleared first, same order as the tracks). Only
+    /// a learned predictor can fail (tract's error, a non-finite output): `out` is then empty.
+    fn step(&mut self, tracks: &TrackSet, out: &mut PredictionSet) -> Result<(), Error>;
 }
 
-/// Settings of the [`ConstantVelocity`] predictor.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+/// Settings of the predictor stage.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PredictorConfig {
     /// Time between predicted steps (sonic-reference A.1: 0.25 s).
     pub step_dt_s: f64,
+    /// A learned predictor's ONNX file (`sonic-train gst`); absent: constant velocity.
+    pub model: Option<PathBuf>,
 }
 
 impl Default for PredictorConfig {
     fn default() -> Self {
-        Self { step_dt_s: 0.25 }
+        Self {
+            step_dt_s: 0.25,
+            model: None,
+        }
+    }
+}
+
+/// The identity of the constant-velocity predictor (what a policy trained on it records).
+pub const CONSTANT_VELOCITY_ID: &str = "constant-velocity";
+
+/// The identity of the predictor `config` selects, without loading it: [`CONSTANT_VELOCITY_ID`] or
+/// the model file's [`crate::gst::model_id`].
+pub fn predictor_id(config: &PredictorConfig) -> Result<String, Error> {
+    match &config.model {
+        None => Ok(CONSTANT_VELOCITY_ID.to_owned()),
+        Some(path) => std::fs::read(path)
+            .map(|bytes| crate::gst::model_id(&bytes))
+            .map_err(|e| Error::Model {
+                path: path.display().to_string(),
+                message: e.to_string(),
+            }),
+    }
+}
+
+/// The predictor a [`PredictorConfig`] selects.
+#[derive(Clone, Debug)]
+pub enum PredictorStage {
+    /// No model file.
+    ConstantVelocity(ConstantVelocity),
+    /// `model` set.
+    Gst(Box<GstPredictor>),
+}
+
+impl PredictorStage {
+    /// Validates `config` and loads the model file if there is one.
+    pub fn new(config: &PredictorConfig) -> Result<Self, Error> {
+        let cv = ConstantVelocity::new(config)?;
+        Ok(match &config.model {
+            None => Self::ConstantVelocity(cv),
+            Some(path) => Self::Gst(Box::new(GstPredictor::load(path, config.step_dt_s)?)),
+        })
+    }
+
+    /// [`CONSTANT_VELOCITY_ID`] or the learned model's [`crate::gst::model_id`].
+    pub fn id(&self) -> &str {
+        match self {
+            Self::ConstantVelocity(_) => CONSTANT_VELOCITY_ID,
+            Self::Gst(g) => g.id(),
+        }
+    }
+
+    /// Forgets every person's history (episode start).
+    pub fn reset(&mut self) {
+        if let Self::Gst(g) = self {
+            g.reset();
+        }
+    }
+}
+
+impl Predictor for PredictorStage {
+    fn step(&mut self, tracks: &TrackSet, out: &mut PredictionSet) -> Result<(), Error> {
+        let result = match self {
+            Self::ConstantVelocity(cv) => cv.step(tracks, out),
+            Self::Gst(g) => g.step(tracks, out),
+        };
+        if result.is_err() {
+            out.people.clear();
+        }
+        result
     }
 }
 
@@ -76,26 +150,28 @@ impl PredictorConfig {
 /// The constant-velocity predictor.
 #[derive(Clone, Debug)]
 pub struct ConstantVelocity {
-    config: PredictorConfig,
+    step_dt_s: f64,
 }
 
 impl ConstantVelocity {
     /// Validates `config`.
     pub fn new(config: &PredictorConfig) -> Result<Self, Error> {
         config.validate()?;
-        Ok(Self { config: *config })
+        Ok(Self {
+            step_dt_s: config.step_dt_s,
+        })
     }
 }
 
 impl Predictor for ConstantVelocity {
-    fn step(&mut self, tracks: &TrackSet, out: &mut PredictionSet) {
+    fn step(&mut self, tracks: &TrackSet, out: &mut PredictionSet) -> Result<(), Error> {
         out.stamp_s = tracks.stamp_s;
         out.people.clear();
         for t in &tracks.tracks {
             let mut future = [Vector2::zeros(); PRED_STEPS];
             for (k, f) in future.iter_mut().enumerate() {
                 // Paper: p_{h,k} = p_h + k dt v_h.
-                *f = t.pos + t.vel * ((k + 1) as f64 * self.config.step_dt_s);
+                *f = t.pos + t.vel * ((k + 1) as f64 * self.step_dt_s);
             }
             let _ = out.people.push(PersonPrediction {
                 id: t.id,
@@ -106,6 +182,7 @@ impl Predictor for ConstantVelocity {
                 future,
             });
         }
+        Ok(())
     }
 }
 
@@ -128,7 +205,7 @@ mod tests {
             })
             .unwrap();
         let mut out = PredictionSet::default();
-        p.step(&tracks, &mut out);
+        p.step(&tracks, &mut out).unwrap();
         let f = out.people[0].future;
         assert_eq!(out.people[0].id, 7);
         assert!((f[0] - Vector2::new(1.1, 1.75)).norm() < 1e-12);
@@ -137,7 +214,11 @@ mod tests {
 
     #[test]
     fn rejects_zero_dt() {
-        let err = ConstantVelocity::new(&PredictorConfig { step_dt_s: 0.0 }).unwrap_err();
+        let err = ConstantVelocity::new(&PredictorConfig {
+            step_dt_s: 0.0,
+            model: None,
+        })
+        .unwrap_err();
         assert!(err.to_string().contains("predictor.step_dt_s"));
     }
 }

@@ -3,7 +3,6 @@
 
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
-use std::sync::atomic::{AtomicUsize, Ordering};
 
 use nalgebra::Vector2;
 use rand::SeedableRng;
@@ -18,17 +17,21 @@ use sonic_models::synthetic::{Noise, Scene, Walkers, cast};
 
 struct Counting;
 
-static ALLOCATIONS: AtomicUsize = AtomicUsize::new(0);
-
 thread_local! {
-    /// Only the measuring thread counts, so the test harness's own threads do not interfere.
+    /// Only a measuring thread counts, each its own allocations, so that the test harness's
+    /// threads and the other test do not interfere.
     static ARMED: Cell<bool> = const { Cell::new(false) };
+    static ALLOCATIONS: Cell<usize> = const { Cell::new(0) };
 }
 
 fn note() {
     if ARMED.try_with(Cell::get).unwrap_or(false) {
-        ALLOCATIONS.fetch_add(1, Ordering::Relaxed);
+        let _ = ALLOCATIONS.try_with(|n| n.set(n.get() + 1));
     }
+}
+
+fn allocations() -> usize {
+    ALLOCATIONS.with(Cell::get)
 }
 
 unsafe impl GlobalAlloc for Counting {
@@ -86,14 +89,16 @@ fn chain_allocates_nothing_per_tick() {
                 vel: Vector2::new(0.3, 0.0),
                 goal: Vector2::new(5.0, 0.0),
             };
-            chain.step(
-                &PerceptionInput {
-                    scan,
-                    laser_pose: Pose2::default(),
-                    robot,
-                },
-                out,
-            );
+            chain
+                .step(
+                    &PerceptionInput {
+                        scan,
+                        laser_pose: Pose2::default(),
+                        robot,
+                    },
+                    out,
+                )
+                .unwrap();
             cost.step(
                 &CostInput {
                     robot_pos: robot.pos,
@@ -118,17 +123,75 @@ fn chain_allocates_nothing_per_tick() {
     for k in 0..20 {
         tick(k, &mut chain, &mut out, &mut scan);
     }
-    let before = ALLOCATIONS.load(Ordering::Relaxed);
+    let before = allocations();
     ARMED.with(|a| a.set(true));
     for k in 20..420 {
         tick(k, &mut chain, &mut out, &mut scan);
     }
     ARMED.with(|a| a.set(false));
-    let after = ALLOCATIONS.load(Ordering::Relaxed);
+    let after = allocations();
     assert!(
         out.tracks.tracks.len() >= 10,
         "the chain must be doing real work: {} tracks",
         out.tracks.tracks.len()
     );
     assert_eq!(after - before, 0, "heap allocations during 400 ticks");
+}
+
+/// Allocations of `f` on this thread.
+fn counted(f: impl FnOnce()) -> usize {
+    let before = allocations();
+    ARMED.with(|a| a.set(true));
+    f();
+    ARMED.with(|a| a.set(false));
+    allocations() - before
+}
+
+#[test]
+fn the_learned_predictor_allocates_only_inside_tract() {
+    use sonic_models::gst::{GstPredictor, Histories, Inputs};
+    use sonic_models::predict::{PredictionSet, Predictor};
+    use sonic_models::track::{Track, TrackSet};
+
+    let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/gst-s42.onnx");
+    let mut gst = GstPredictor::load(&model, 0.25).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let mut walkers = Walkers::new(20, 5.0, &mut rng);
+    let mut tracks = TrackSet::default();
+    let mut out = PredictionSet::default();
+    let frame = |walkers: &mut Walkers, tracks: &mut TrackSet| {
+        walkers.advance(0.25);
+        tracks.tracks.clear();
+        for (i, &(pos, vel, radius_m)) in walkers.people.iter().enumerate() {
+            let _ = tracks.tracks.push(Track {
+                id: i as u64,
+                pos,
+                vel,
+                radius_m,
+                observed: true,
+                reported: true,
+            });
+        }
+    };
+    for _ in 0..10 {
+        frame(&mut walkers, &mut tracks);
+        gst.step(&tracks, &mut out).unwrap();
+    }
+    // What tract allocates for one run (its outputs and per-op buffers), measured alone.
+    let mut histories = Histories::default();
+    histories.update(&tracks);
+    let mut inputs = Inputs::default();
+    inputs.fill(histories.rows(), 0.25);
+    let tract_only = counted(|| {
+        gst.forward(&inputs).unwrap();
+    });
+    for _ in 0..50 {
+        frame(&mut walkers, &mut tracks);
+        let step = counted(|| gst.step(&tracks, &mut out).unwrap());
+        assert_eq!(step, tract_only, "the step allocates beyond tract's run");
+    }
+    assert!(
+        out.people.iter().all(|p| p.future[4] != p.pos),
+        "every walker predicted"
+    );
 }

@@ -19,7 +19,7 @@ use sonic_models::observation::{
     RobotState,
 };
 use sonic_models::policy::{OnnxPolicy, PolicyError, PolicyInput, PolicyOutput};
-use sonic_models::predict::{ConstantVelocity, PredictionSet, Predictor, PredictorConfig};
+use sonic_models::predict::{PredictionSet, Predictor, PredictorConfig, PredictorStage};
 use sonic_models::track::{Track, TrackSet};
 
 use crate::ConfigError;
@@ -41,7 +41,7 @@ pub enum EnvError {
 }
 
 /// Settings of the perception that turns the world into observations and costs.
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PerceptionConfig {
     /// Give the DtACI radii to the policy (false: the score slots hold 0, the "RL w/o ACI" ablation;
@@ -53,7 +53,8 @@ pub struct PerceptionConfig {
     pub cost: CostConfig,
     /// Observation constants (robot radius, v_pref).
     pub observation: ObservationConfig,
-    /// Prediction step (A.1: 0.25 s, equal to the world's dt).
+    /// Prediction step (A.1: 0.25 s, equal to the world's dt) and the learned predictor's file
+    /// (none: constant velocity, "RL with CV").
     pub predictor: PredictorConfig,
 }
 
@@ -74,7 +75,7 @@ impl Default for PerceptionConfig {
 #[derive(Clone, Debug)]
 pub struct GroundTruthPerception {
     config: PerceptionConfig,
-    predictor: ConstantVelocity,
+    predictor: PredictorStage,
     dtaci: DtAci,
     builder: ObservationBuilder,
     cost: IntrusionCost,
@@ -89,8 +90,8 @@ impl GroundTruthPerception {
     /// Builds the stages; the first invalid field is reported.
     pub fn new(config: &PerceptionConfig) -> Result<Self, EnvError> {
         Ok(Self {
-            config: *config,
-            predictor: ConstantVelocity::new(&config.predictor)?,
+            config: config.clone(),
+            predictor: PredictorStage::new(&config.predictor)?,
             dtaci: DtAci::new(&config.dtaci)?,
             builder: ObservationBuilder::new(&config.observation)?,
             cost: IntrusionCost::new(&config.cost)?,
@@ -105,15 +106,22 @@ impl GroundTruthPerception {
     /// New episode: forgets every human's DtACI state (Part 1b: histories reset at each episode
     /// start) and reseeds the expert draws.
     pub fn reset(&mut self, seed: u64) {
+        self.predictor.reset();
         self.dtaci.reset(seed);
+    }
+
+    /// The predictor's identity ([`PredictorStage::id`]).
+    pub fn predictor_id(&self) -> &str {
+        self.predictor.id()
     }
 
     /// Perceives the world's current state: fills the observation and the cost of this state.
     ///
     /// Every human is a track with its person id (a respawned human is a new person, so it gets
     /// fresh DtACI learners, D.5); it is measured and reported while it is within sensor range
-    /// (A.7). DtACI scores the past predictions first, then issues radii (D.3, D.4).
-    pub fn perceive(&mut self, world: &World) {
+    /// (A.7). DtACI scores the past predictions first, then issues radii (D.3, D.4). Only a
+    /// learned predictor can fail; the observation and cost must then not be used.
+    pub fn perceive(&mut self, world: &World) -> Result<(), sonic_models::Error> {
         let r = world.robot();
         self.tracks.stamp_s = world.time_s();
         self.tracks.tracks.clear();
@@ -127,7 +135,7 @@ impl GroundTruthPerception {
                 reported: h.visible,
             });
         }
-        self.predictor.step(&self.tracks, &mut self.predictions);
+        self.predictor.step(&self.tracks, &mut self.predictions)?;
         self.dtaci.step(&self.predictions, &mut self.radii);
         let input = ObservationInput {
             robot: RobotState {
@@ -150,6 +158,7 @@ impl GroundTruthPerception {
             radii: &self.radii,
         };
         self.cost.step(&cost_in, &mut self.cost_out);
+        Ok(())
     }
 
     /// The observation of the last perceived state.
@@ -216,27 +225,28 @@ impl SonicEnv {
             world: World::new(&config.world)?,
             perception: GroundTruthPerception::new(&config.perception)?,
         };
-        env.reset(0);
+        env.reset(0)?;
         Ok(env)
     }
 
-    /// Starts an episode from `seed` and perceives its first state.
-    pub fn reset(&mut self, seed: u64) {
+    /// Starts an episode from `seed` and perceives its first state (a learned predictor's failure
+    /// is the error).
+    pub fn reset(&mut self, seed: u64) -> Result<(), sonic_models::Error> {
         self.world.reset(seed);
         self.perception.reset(dtaci_seed(seed));
-        self.perception.perceive(&self.world);
+        self.perception.perceive(&self.world)
     }
 
     /// Applies `action` (world-frame velocity, clipped by the world) for one step.
-    pub fn step(&mut self, action: Vector2<f64>) -> EnvStep {
+    pub fn step(&mut self, action: Vector2<f64>) -> Result<EnvStep, sonic_models::Error> {
         let out = self.world.step(action);
-        self.perception.perceive(&self.world);
-        EnvStep {
+        self.perception.perceive(&self.world)?;
+        Ok(EnvStep {
             event: out.event,
             reward: out.reward,
             cost: self.perception.cost(),
             done: out.event.is_terminal(),
-        }
+        })
     }
 
     /// The observation of the current state.
@@ -316,10 +326,23 @@ impl ObservationPolicy for OnnxRunner {
 }
 
 /// The `sonic-eval --policy onnx:PATH` robot: the ONNX policy at `path` behind the trainer's
-/// perception (the "RL with CV" setting) with the default settings.
-pub fn onnx_robot(path: &Path) -> Result<PerceivingPolicy<OnnxRunner>, EnvError> {
+/// perception with the default settings and the predictor of `predictor` (constant velocity:
+/// "RL with CV"), which must be the one the policy was trained with.
+pub fn onnx_robot(
+    path: &Path,
+    predictor: &PredictorConfig,
+) -> Result<PerceivingPolicy<OnnxRunner>, EnvError> {
     let runner = OnnxRunner::load(path, "sonic-onnx")?;
-    PerceivingPolicy::new(&PerceptionConfig::default(), runner)
+    let config = PerceptionConfig {
+        predictor: predictor.clone(),
+        ..Default::default()
+    };
+    let robot = PerceivingPolicy::new(&config, runner)?;
+    robot
+        .policy
+        .policy()
+        .check_predictor(path, robot.perception.predictor_id())?;
+    Ok(robot)
 }
 
 /// A [`RobotPolicy`] that perceives the world as the trainer does and asks an
@@ -358,10 +381,10 @@ impl<P: ObservationPolicy> RobotPolicy for PerceivingPolicy<P> {
             let seed = r.pos.x.to_bits() ^ r.goal.y.to_bits().rotate_left(17);
             self.perception.reset(dtaci_seed(seed));
         }
-        self.perception.perceive(world);
-        match self.policy.act(self.perception.observation()) {
-            Ok(a) => a,
-            Err(_) => {
+        let perceived = self.perception.perceive(world);
+        match perceived.map(|()| self.policy.act(self.perception.observation())) {
+            Ok(Ok(a)) => a,
+            _ => {
                 self.failures += 1;
                 Vector2::zeros()
             }
@@ -377,7 +400,7 @@ mod tests {
     #[test]
     fn reset_gives_initial_radii_and_true_positions() {
         let mut env = SonicEnv::new(&SonicEnvConfig::default()).unwrap();
-        env.reset(3);
+        env.reset(3).unwrap();
         let obs = *env.observation();
         let flat = obs.as_flat();
         let n = flat[DETECTED_OFFSET] as usize;
@@ -402,10 +425,10 @@ mod tests {
     fn same_seed_same_episode_and_costs() {
         let run = || {
             let mut env = SonicEnv::new(&SonicEnvConfig::default()).unwrap();
-            env.reset(11);
+            env.reset(11).unwrap();
             let mut trace = Vec::new();
             for k in 0..60 {
-                let s = env.step(Vector2::new((k as f64 * 0.1).cos(), 0.5));
+                let s = env.step(Vector2::new((k as f64 * 0.1).cos(), 0.5)).unwrap();
                 trace.push((s.reward, s.cost, env.observation().as_flat()[9]));
                 if s.done {
                     break;
@@ -426,8 +449,8 @@ mod tests {
             ..Default::default()
         };
         let mut env = SonicEnv::new(&cfg).unwrap();
-        env.reset(5);
-        env.step(Vector2::new(0.5, 0.0));
+        env.reset(5).unwrap();
+        env.step(Vector2::new(0.5, 0.0)).unwrap();
         assert!(
             env.observation()
                 .humans

@@ -29,7 +29,7 @@ use sonic_models::hungarian::{Hungarian, MAX_ASSIGN, UNASSIGNED};
 use sonic_models::observation::{Observation, ObservationBuilder, ObservationInput, RobotState};
 use sonic_models::pipeline::{Perception, PerceptionConfig, PerceptionInput, PerceptionOutput};
 use sonic_models::predict::{
-    ConstantVelocity, PRED_STEPS, PersonPrediction, PredictionSet, Predictor,
+    PRED_STEPS, PersonPrediction, PredictionSet, Predictor, PredictorStage,
 };
 use sonic_models::track::{Track, TrackSet};
 use sonic_sim::lidar::{LaserPose, Lidar, LidarConfig, PersonShape, leg_circles};
@@ -182,8 +182,8 @@ pub fn run_episode(h: &Harness, seed: u64) -> anyhow::Result<Vec<StepLog>> {
     let mut chain = Perception::new(&h.perception)?;
     chain.reset(seed);
     let mut out = Box::new(PerceptionOutput::default());
-    // The trainer's path: truth -> CV -> DtACI -> observation.
-    let mut cv = ConstantVelocity::new(&h.perception.predictor)?;
+    // The trainer's path: truth -> predictor -> DtACI -> observation.
+    let mut predictor = PredictorStage::new(&h.perception.predictor)?;
     let mut dtaci = DtAci::new(&h.perception.dtaci)?;
     dtaci.reset(seed.wrapping_add(1));
     let mut builder = ObservationBuilder::new(&h.perception.observation)?;
@@ -224,7 +224,7 @@ pub fn run_episode(h: &Harness, seed: u64) -> anyhow::Result<Vec<StepLog>> {
             },
             robot: state,
         };
-        chain.step(&input, &mut out);
+        chain.step(&input, &mut out)?;
 
         gt_tracks.stamp_s = world.time_s();
         gt_tracks.tracks.clear();
@@ -239,7 +239,7 @@ pub fn run_episode(h: &Harness, seed: u64) -> anyhow::Result<Vec<StepLog>> {
             };
             let _ = gt_tracks.tracks.push(track);
         }
-        cv.step(&gt_tracks, &mut gt_preds);
+        predictor.step(&gt_tracks, &mut gt_preds)?;
         dtaci.step(&gt_preds, &mut gt_radii);
         builder.step(
             &ObservationInput {

@@ -38,6 +38,9 @@ pub enum ExportError {
     /// A weight could not be read from the network.
     #[error("export: reading weights of `{0}`")]
     Weights(&'static str),
+    /// The training config's predictor file could not be read (its identity goes into the file).
+    #[error("export: {0}")]
+    Predictor(#[from] sonic_models::Error),
     /// The file could not be written.
     #[error("export: writing {path}: {source}")]
     Io {
@@ -48,13 +51,15 @@ pub enum ExportError {
     },
 }
 
-struct Graph {
+/// An ONNX graph under construction: nodes, initialisers and a name counter.
+#[derive(Default)]
+pub(crate) struct Graph {
     nodes: Vec<pb::NodeProto>,
     inits: Vec<pb::TensorProto>,
     next: usize,
 }
 
-fn attr_int(name: &str, i: i64) -> pb::AttributeProto {
+pub(crate) fn attr_int(name: &str, i: i64) -> pb::AttributeProto {
     pb::AttributeProto {
         name: name.into(),
         r#type: pb::attribute_proto::AttributeType::Int as i32,
@@ -101,7 +106,7 @@ impl Graph {
         format!("{hint}_{}", self.next)
     }
 
-    fn float(&mut self, hint: &str, dims: &[i64], data: Vec<f32>) -> String {
+    pub(crate) fn float(&mut self, hint: &str, dims: &[i64], data: Vec<f32>) -> String {
         let name = self.fresh(hint);
         self.inits.push(pb::TensorProto {
             dims: dims.to_vec(),
@@ -113,11 +118,11 @@ impl Graph {
         name
     }
 
-    fn scalar(&mut self, v: f32) -> String {
+    pub(crate) fn scalar(&mut self, v: f32) -> String {
         self.float("c", &[], vec![v])
     }
 
-    fn ints(&mut self, data: &[i64]) -> String {
+    pub(crate) fn ints(&mut self, data: &[i64]) -> String {
         let name = self.fresh("i");
         self.inits.push(pb::TensorProto {
             dims: vec![data.len() as i64],
@@ -129,7 +134,7 @@ impl Graph {
         name
     }
 
-    fn op_named(
+    pub(crate) fn op_named(
         &mut self,
         op: &str,
         inputs: &[&str],
@@ -148,28 +153,49 @@ impl Graph {
         out.to_string()
     }
 
-    fn op(&mut self, op: &str, inputs: &[&str], attrs: Vec<pb::AttributeProto>) -> String {
+    pub(crate) fn op(
+        &mut self,
+        op: &str,
+        inputs: &[&str],
+        attrs: Vec<pb::AttributeProto>,
+    ) -> String {
         let out = self.fresh(&op.to_lowercase());
         self.op_named(op, inputs, attrs, &out)
     }
 
-    fn slice(&mut self, x: &str, axis: i64, start: usize, end: usize) -> String {
+    pub(crate) fn slice(&mut self, x: &str, axis: i64, start: usize, end: usize) -> String {
         let s = self.ints(&[start as i64]);
         let e = self.ints(&[end as i64]);
         let a = self.ints(&[axis]);
         self.op("Slice", &[x, &s, &e, &a], vec![])
     }
 
-    fn reshape(&mut self, x: &str, shape: &[i64]) -> String {
+    pub(crate) fn reshape(&mut self, x: &str, shape: &[i64]) -> String {
         let s = self.ints(shape);
         self.op("Reshape", &[x, &s], vec![])
     }
 
-    fn transpose(&mut self, x: &str, perm: &[i64]) -> String {
+    pub(crate) fn transpose(&mut self, x: &str, perm: &[i64]) -> String {
         self.op("Transpose", &[x], vec![attr_ints("perm", perm)])
     }
 
-    fn linear(&mut self, x: &str, l: &Linear, what: &'static str) -> Result<String, ExportError> {
+    pub(crate) fn linear(
+        &mut self,
+        x: &str,
+        l: &Linear,
+        what: &'static str,
+    ) -> Result<String, ExportError> {
+        self.linear_scaled(x, l, 1.0, what)
+    }
+
+    /// `x W s + b s`: a linear layer whose output is scaled by `s`, folded into its constants.
+    pub(crate) fn linear_scaled(
+        &mut self,
+        x: &str,
+        l: &Linear,
+        s: f32,
+        what: &'static str,
+    ) -> Result<String, ExportError> {
         let w = l.weight.val();
         let [i, o] = w.dims();
         let wv = w
@@ -181,14 +207,15 @@ impl Graph {
             .into_data()
             .try_to_vec::<f32>()
             .map_err(|_| ExportError::Weights(what))?;
-        let wn = self.float(what, &[i as i64, o as i64], wv);
-        let bn = self.float(what, &[o as i64], bv);
+        let scale = |v: Vec<f32>| v.into_iter().map(|x| x * s).collect();
+        let wn = self.float(what, &[i as i64, o as i64], scale(wv));
+        let bn = self.float(what, &[o as i64], scale(bv));
         let m = self.op("MatMul", &[x, &wn], vec![]);
         Ok(self.op("Add", &[&m, &bn], vec![]))
     }
 
     /// `x * valid + (valid - 1) * 1e9`: masked logits exactly as in the network.
-    fn mask(&mut self, x: &str, valid: &str) -> String {
+    pub(crate) fn mask(&mut self, x: &str, valid: &str) -> String {
         let one = self.scalar(1.0);
         let big = self.scalar(-MASKED_LOGIT);
         let kept = self.op("Mul", &[x, valid], vec![]);
@@ -204,11 +231,7 @@ pub fn onnx_model(
     cfg: &NetConfig,
     info: &ExportInfo<'_>,
 ) -> Result<pb::ModelProto, ExportError> {
-    let mut g = Graph {
-        nodes: Vec::new(),
-        inits: Vec::new(),
-        next: 0,
-    };
+    let mut g = Graph::default();
     let t = &net.trunk;
     let n = MAX_HUMANS as i64;
     let (heads, d) = (cfg.heads as i64, cfg.head_dim() as i64);
@@ -330,11 +353,36 @@ pub fn onnx_model(
         (keys::STEPS, info.steps.to_string()),
         (keys::SEED, c.seed.to_string()),
         (
+            keys::PREDICTOR,
+            sonic_models::predict::predictor_id(&c.env.perception.predictor)?,
+        ),
+        (
             "sonic.train_config",
             serde_json::to_string(c).unwrap_or_default(),
         ),
     ];
-    Ok(pb::ModelProto {
+    let gru = cfg.gru as i64;
+    Ok(model_proto(
+        g,
+        "sonic_policy",
+        &[("obs", &[1, OBS_LEN as i64]), ("h", &[1, gru])],
+        &[("action", &[1, 2]), ("h_out", &[1, gru])],
+        &meta,
+    ))
+}
+
+/// A float tensor's name and shape, for the graph's inputs and outputs.
+pub(crate) type Io<'a> = (&'a str, &'a [i64]);
+
+/// The model of graph `g` named `name`, with its float inputs and outputs and `meta`data.
+pub(crate) fn model_proto(
+    g: Graph,
+    name: &str,
+    inputs: &[Io<'_>],
+    outputs: &[Io<'_>],
+    meta: &[(&str, String)],
+) -> pb::ModelProto {
+    pb::ModelProto {
         ir_version: 8,
         opset_import: vec![pb::OperatorSetIdProto {
             domain: String::new(),
@@ -344,27 +392,21 @@ pub fn onnx_model(
         producer_version: env!("CARGO_PKG_VERSION").into(),
         graph: Some(pb::GraphProto {
             node: g.nodes,
-            name: "sonic_policy".into(),
+            name: name.into(),
             initializer: g.inits,
-            input: vec![
-                value_info("obs", &[1, OBS_LEN as i64]),
-                value_info("h", &[1, cfg.gru as i64]),
-            ],
-            output: vec![
-                value_info("action", &[1, 2]),
-                value_info("h_out", &[1, cfg.gru as i64]),
-            ],
+            input: inputs.iter().map(|(n, d)| value_info(n, d)).collect(),
+            output: outputs.iter().map(|(n, d)| value_info(n, d)).collect(),
             ..Default::default()
         }),
         metadata_props: meta
-            .into_iter()
+            .iter()
             .map(|(k, v)| pb::StringStringEntryProto {
                 key: k.to_string(),
-                value: v,
+                value: v.clone(),
             })
             .collect(),
         ..Default::default()
-    })
+    }
 }
 
 /// Writes `net`'s actor to `path` as ONNX.

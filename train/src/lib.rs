@@ -9,11 +9,13 @@
 //! * [`ppo`]: GAE, the combined advantage, the Lagrange multiplier, Adam, the global-norm clip;
 //! * [`trainer`]: vectorised envs, rollouts, PPO epochs, checkpoints and resume;
 //! * [`export`]: the actor as ONNX with metadata;
+//! * [`gst`]: the learned trajectory predictor's data set, network, training and export;
 //! * [`plot`]: CSV and PNG curves.
 
 pub mod config;
 pub mod export;
 pub mod fastnet;
+pub mod gst;
 pub mod learn;
 pub mod net;
 pub mod plot;

@@ -8,11 +8,11 @@ use std::time::Instant;
 use anyhow::{Context, bail};
 use clap::{Parser, Subcommand};
 use indicatif::{ProgressBar, ProgressStyle};
-use sonic_train::fastnet;
 use sonic_train::learn::Learner;
 use sonic_train::net::NetConfig;
 use sonic_train::plot::{read_reference_curve, write_csv, write_png};
 use sonic_train::{TrainConfig, Trainer, Variant, export_policy};
+use sonic_train::{fastnet, gst};
 
 #[derive(Parser, Debug)]
 #[command(version, about = "Train, export and benchmark SoNIC policies")]
@@ -83,6 +83,29 @@ enum Command {
         /// The PNG to write.
         #[arg(long)]
         out: PathBuf,
+    },
+    /// Write the learned predictor's data set (train, validation and test splits) to OUT.
+    GstData {
+        /// Data directory.
+        #[arg(long, default_value = "target/gst-data")]
+        out: PathBuf,
+        /// Episodes of the train, validation and test splits.
+        #[arg(long, default_value = "800,50,100", value_parser = parse_three)]
+        episodes: [u64; 3],
+    },
+    /// Train (or continue) the learned predictor in OUT on the data set in DATA: checkpoint.json
+    /// after every epoch, curves.png, gst.onnx (the best validation epoch) and metrics.json (test
+    /// ADE / FDE beside constant velocity's).
+    Gst {
+        /// Run directory.
+        #[arg(long)]
+        out: PathBuf,
+        /// Data directory (`sonic-train gst-data`).
+        #[arg(long, default_value = "target/gst-data")]
+        data: PathBuf,
+        /// Predictor training config (TOML, any subset of the fields of GstTrainConfig).
+        #[arg(long)]
+        config: Option<PathBuf>,
     },
     /// Measure training throughput (env steps/s, updates/min, the sim / act / learn split, the
     /// learn phase's GFLOP/s beside this machine's single-thread sgemm), each learner in turn on
@@ -180,7 +203,90 @@ fn main() -> anyhow::Result<()> {
             schedules,
             learners,
         } => bench(updates, &presets, &schedules, &learners),
+        Command::GstData { out, episodes } => {
+            let world = sonic_sim::world::WorldConfig::default();
+            let started = Instant::now();
+            let n = gst::write_data_set(&world, episodes, &out)?;
+            println!(
+                "wrote {}: {} / {} / {} scenes (train / validation / test) in {:.1} s",
+                out.display(),
+                n[0],
+                n[1],
+                n[2],
+                started.elapsed().as_secs_f64()
+            );
+            Ok(())
+        }
+        Command::Gst { out, data, config } => train_predictor(&out, &data, config.as_deref()),
     }
+}
+
+/// `A,B,C` as three counts.
+fn parse_three(s: &str) -> Result<[u64; 3], String> {
+    let v: Vec<u64> = s
+        .split(',')
+        .map(|x| x.trim().parse::<u64>().map_err(|e| format!("{x:?}: {e}")))
+        .collect::<Result<_, _>>()?;
+    v.try_into()
+        .map_err(|v: Vec<u64>| format!("expected three counts, got {}", v.len()))
+}
+
+fn train_predictor(out: &Path, data: &Path, config: Option<&Path>) -> anyhow::Result<()> {
+    let cfg: gst::GstTrainConfig = match config {
+        Some(p) => toml::from_str(
+            &std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?,
+        )
+        .with_context(|| format!("config file {}", p.display()))?,
+        None => gst::GstTrainConfig::default(),
+    };
+    let bar = ProgressBar::new(1).with_style(ProgressStyle::with_template(
+        "{elapsed_precise} [{bar:30}] {pos}/{len} steps | {msg}",
+    )?);
+    let started = Instant::now();
+    let quiet = !std::io::stderr().is_terminal();
+    let ck = gst::train(&cfg, data, out, |done, total, loss| {
+        bar.set_length(total);
+        bar.set_position(done);
+        bar.set_message(format!("ADE {loss:.4} m"));
+        if quiet && done % 500 == 0 {
+            eprintln!("step {done}/{total} ADE {loss:.4} m");
+        }
+    })?;
+    bar.finish_and_clear();
+    let dev = burn::tensor::Device::flex();
+    let (best_val, params) = ck.best.clone().context("no epoch was trained")?;
+    let net = gst::network(&params, &dev);
+    let test = gst::read_scenes(&data.join(gst::Split::Test.file()))?;
+    let (g, cv) = gst::evaluate(&net, &test, cfg.dt_s, &dev);
+    let onnx = out.join("gst.onnx");
+    gst::export(&net, cfg.dt_s, &onnx)?;
+    let png = out.join("curves.png");
+    sonic_train::plot::write_predictor_png(&ck.loss, &ck.validation, ck.cv_validation, &png)?;
+    let metrics = serde_json::json!({
+        "test_scenes": test.len(),
+        "gst": {"ade_m": g[0], "fde_m": g[1]},
+        "constant_velocity": {"ade_m": cv[0], "fde_m": cv[1]},
+        "ade_reduction": 1.0 - g[0] / cv[0],
+        "fde_reduction": 1.0 - g[1] / cv[1],
+        "best_validation_ade_m": best_val,
+        "epochs": ck.epochs_done,
+    });
+    std::fs::write(
+        out.join("metrics.json"),
+        serde_json::to_string_pretty(&metrics)?,
+    )?;
+    println!(
+        "test ADE / FDE: learned {:.4} / {:.4} m, constant velocity {:.4} / {:.4} m ({:.1} % / {:.1} % lower); {} in {:.0} s",
+        g[0],
+        g[1],
+        cv[0],
+        cv[1],
+        100.0 * (1.0 - g[0] / cv[0]),
+        100.0 * (1.0 - g[1] / cv[1]),
+        onnx.display(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
 }
 
 fn build_config(

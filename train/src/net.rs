@@ -139,7 +139,7 @@ impl NetConfig {
 
 /// How a layer's weights start (E: "ortho√2" layers, PyTorch default for the rest).
 #[derive(Clone, Copy, Debug)]
-enum Init {
+pub(crate) enum Init {
     /// Orthogonal with this gain, zero bias.
     Ortho(f64),
     /// U(-1/sqrt(in), 1/sqrt(in)) for weight and bias (PyTorch's Linear default).
@@ -180,7 +180,7 @@ fn orthogonal(rows: usize, cols: usize, gain: f64, rng: &mut ChaCha8Rng) -> Vec<
 }
 
 /// A burn `Linear` (weight [in, out]) initialised from `rng`.
-fn linear(
+pub(crate) fn linear(
     input: usize,
     output: usize,
     init: Init,

@@ -74,6 +74,9 @@ pub fn read_reference_curve(path: &Path) -> Result<Vec<(f64, f64)>, PlotError> {
         .collect()
 }
 
+/// A line of a panel: its name, colour and points.
+type Series<'a> = Vec<(&'a str, RGBColor, Vec<(f64, f64)>)>;
+
 /// Draws the curves of `rows` against environment steps to a PNG at `path`, with the reference's
 /// reward curve (`reference`, as far as `rows` go) beside ours.
 pub fn write_png(
@@ -81,19 +84,6 @@ pub fn write_png(
     reference: &[(f64, f64)],
     path: &Path,
 ) -> Result<(), PlotError> {
-    let err = |m: String| PlotError {
-        path: path.display().to_string(),
-        message: m,
-    };
-    static REGISTERED: OnceLock<bool> = OnceLock::new();
-    if !*REGISTERED
-        .get_or_init(|| register_font(FONT_FAMILY, FontStyle::Normal, FONT_BYTES).is_ok())
-    {
-        return Err(err("the embedded font could not be parsed".into()));
-    }
-    let root = BitMapBackend::new(path, (1200, 900)).into_drawing_area();
-    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
-    let panels = root.split_evenly((2, 2));
     let x_max = rows.last().map_or(1.0, |r| r.steps as f64).max(1.0);
     let of = |f: fn(&CurveRow) -> f64| rows.iter().map(|r| (r.steps as f64, f(r))).collect();
     let reference: Vec<(f64, f64)> = reference
@@ -101,7 +91,6 @@ pub fn write_png(
         .copied()
         .filter(|&(x, _)| x <= x_max)
         .collect();
-    type Series<'a> = Vec<(&'a str, RGBColor, Vec<(f64, f64)>)>;
     let specs: Vec<(&str, Series)> = vec![
         (
             "episode reward",
@@ -123,6 +112,74 @@ pub fn write_png(
             vec![("SR", GREEN, of(|r| r.sr)), ("CR", RED, of(|r| r.cr))],
         ),
     ];
+    let x_axis = XAxis {
+        desc: "environment steps",
+        max: x_max,
+        format: |x| format!("{:.2}M", x / 1e6),
+    };
+    draw_panels(path, (2, 2), &x_axis, specs)
+}
+
+/// The learned predictor's curves against epochs (fractional within an epoch): the training
+/// loss, and the validation ADE / FDE beside constant velocity's.
+pub fn write_predictor_png(
+    loss: &[(f64, f64)],
+    val: &[(f64, f64, f64)],
+    cv: (f64, f64),
+    path: &Path,
+) -> Result<(), PlotError> {
+    let x_max = loss.last().map_or(1.0, |p| p.0).max(1.0);
+    let flat = |v: f64| vec![(0.0, v), (x_max, v)];
+    let specs: Vec<(&str, Series)> = vec![
+        (
+            "training loss (ADE, m)",
+            vec![("loss", BLUE, loss.to_vec())],
+        ),
+        (
+            "validation ADE / FDE (m)",
+            vec![
+                ("ADE", BLUE, val.iter().map(|p| (p.0, p.1)).collect()),
+                ("FDE", RED, val.iter().map(|p| (p.0, p.2)).collect()),
+                ("CV ADE", BLACK, flat(cv.0)),
+                ("CV FDE", MAGENTA, flat(cv.1)),
+            ],
+        ),
+    ];
+    let x_axis = XAxis {
+        desc: "epochs",
+        max: x_max,
+        format: |x| format!("{x:.1}"),
+    };
+    draw_panels(path, (1, 2), &x_axis, specs)
+}
+
+struct XAxis {
+    desc: &'static str,
+    max: f64,
+    format: fn(&f64) -> String,
+}
+
+/// One panel per spec on a `grid` of panels, each line with its legend.
+fn draw_panels(
+    path: &Path,
+    grid: (usize, usize),
+    x: &XAxis,
+    specs: Vec<(&str, Series)>,
+) -> Result<(), PlotError> {
+    let err = |m: String| PlotError {
+        path: path.display().to_string(),
+        message: m,
+    };
+    static REGISTERED: OnceLock<bool> = OnceLock::new();
+    if !*REGISTERED
+        .get_or_init(|| register_font(FONT_FAMILY, FontStyle::Normal, FONT_BYTES).is_ok())
+    {
+        return Err(err("the embedded font could not be parsed".into()));
+    }
+    let size = (600 * grid.1 as u32, 450 * grid.0 as u32);
+    let root = BitMapBackend::new(path, size).into_drawing_area();
+    root.fill(&WHITE).map_err(|e| err(e.to_string()))?;
+    let panels = root.split_evenly(grid);
     for (area, (title, series)) in panels.iter().zip(specs) {
         let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
         for &(_, v) in series.iter().flat_map(|(_, _, points)| points) {
@@ -143,13 +200,13 @@ pub fn write_png(
             .margin(10)
             .x_label_area_size(35)
             .y_label_area_size(60)
-            .build_cartesian_2d(0.0..x_max, (lo - pad)..(hi + pad))
+            .build_cartesian_2d(0.0..x.max, (lo - pad)..(hi + pad))
             .map_err(|e| err(e.to_string()))?;
         chart
             .configure_mesh()
-            .x_desc("environment steps")
+            .x_desc(x.desc)
             .x_labels(6)
-            .x_label_formatter(&|x| format!("{:.2}M", x / 1e6))
+            .x_label_formatter(&x.format)
             .label_style((FONT_FAMILY, 14))
             .draw()
             .map_err(|e| err(e.to_string()))?;
@@ -190,6 +247,15 @@ mod tests {
         let png = dir.join("curves.png");
         write_png(&[CurveRow::default()], &curve, &png).unwrap();
         assert!(std::fs::metadata(&png).unwrap().len() > 0);
+        let png2 = dir.join("predictor.png");
+        write_predictor_png(
+            &[(0.5, 0.1), (1.0, 0.08)],
+            &[(1.0, 0.06, 0.12)],
+            (0.07, 0.14),
+            &png2,
+        )
+        .unwrap();
+        assert!(std::fs::metadata(&png2).unwrap().len() > 0);
         std::fs::write(&good, "misc/total_timesteps,eprewmean\n80640,oops\n").unwrap();
         let e = read_reference_curve(&good).unwrap_err().to_string();
         assert!(e.contains("line 2"), "{e}");

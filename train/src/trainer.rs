@@ -41,6 +41,9 @@ pub enum TrainError {
     /// The environment could not be built.
     #[error("environment: {0}")]
     Env(#[from] EnvError),
+    /// The perception failed while running (a learned predictor's error or non-finite output).
+    #[error("perception: {0}")]
+    Perception(#[from] sonic_models::Error),
     /// A checkpoint file could not be read or written.
     #[error("checkpoint {path}: {message}")]
     Checkpoint {
@@ -333,10 +336,10 @@ impl Trainer {
                     },
                     rng,
                 };
-                start_episode(&mut slot, &cfg, i);
-                slot
+                start_episode(&mut slot, &cfg, i)?;
+                Ok(slot)
             })
-            .collect();
+            .collect::<Result<_, TrainError>>()?;
         Ok(Self {
             rng: ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5eed_ba7c),
             cfg,
@@ -435,7 +438,7 @@ impl Trainer {
     /// One update: a rollout of `rollout_len` steps in every env, then lambda, then the PPO epochs.
     pub fn update(&mut self) -> Result<CurveRow, TrainError> {
         let t_start = Instant::now();
-        let (rollout, last_obs, sim_s, act_s) = self.rollout();
+        let (rollout, last_obs, sim_s, act_s) = self.rollout()?;
         let t_learn = Instant::now();
         let cpu_learn = fastnet::cpu_seconds(CpuClock::Process);
         let e = self.cfg.ppo.num_envs;
@@ -618,7 +621,7 @@ impl Trainer {
         )
     }
 
-    fn rollout(&mut self) -> (Rollout, Vec<[f32; OBS_LEN]>, f64, f64) {
+    fn rollout(&mut self) -> Result<(Rollout, Vec<[f32; OBS_LEN]>, f64, f64), TrainError> {
         let e = self.cfg.ppo.num_envs;
         let t_len = self.cfg.ppo.rollout_len;
         let g = self.cfg.net.gru;
@@ -670,7 +673,7 @@ impl Trainer {
                         .copy_from_slice(&h_next[i * g..(i + 1) * g]);
                     step_slot(slot, &cfg, i, means[i], std, label)
                 })
-                .collect();
+                .collect::<Result<_, _>>()?;
             sim_s += t1.elapsed().as_secs_f64();
             for (i, r) in results.into_iter().enumerate() {
                 ro.obs.push(obs[i]);
@@ -698,7 +701,7 @@ impl Trainer {
             .iter()
             .map(|s| s.env.observation().as_flat())
             .collect();
-        (ro, last_obs, sim_s, act_s)
+        Ok((ro, last_obs, sim_s, act_s))
     }
 
     /// The PPO epochs (F.2 step 5). Returns mean [policy loss, value loss, cost value loss,
@@ -976,9 +979,9 @@ impl Trainer {
         }
         for (slot, state) in t.slots.iter_mut().zip(meta.slots) {
             slot.rng = state.rng.restore().map_err(|e| ckpt_err(&m, e))?;
-            slot.env.reset(state.episode_seed);
+            slot.env.reset(state.episode_seed)?;
             for a in &state.actions {
-                slot.env.step(Vector2::new(a[0], a[1]));
+                slot.env.step(Vector2::new(a[0], a[1]))?;
             }
             slot.state = state;
         }
@@ -1002,7 +1005,11 @@ struct StepResult {
     finished: Option<EpisodeStat>,
 }
 
-fn start_episode(slot: &mut Slot, cfg: &TrainConfig, env: usize) {
+fn start_episode(
+    slot: &mut Slot,
+    cfg: &TrainConfig,
+    env: usize,
+) -> Result<(), sonic_models::Error> {
     let k = slot.state.episodes_started;
     slot.state.episode_seed = training_seed(cfg.seed, cfg.ppo.num_envs, env, k);
     slot.state.episodes_started += 1;
@@ -1011,10 +1018,11 @@ fn start_episode(slot: &mut Slot, cfg: &TrainConfig, env: usize) {
     slot.state.cost = 0.0;
     slot.state.intrusion = 0.0;
     slot.state.mask = 0.0;
-    slot.env.reset(slot.state.episode_seed);
+    slot.env.reset(slot.state.episode_seed)?;
     if let Some(e) = slot.expert.as_mut() {
         e.reset();
     }
+    Ok(())
 }
 
 /// The surface distance from the robot to the nearest visible human (infinite with none).
@@ -1038,7 +1046,7 @@ fn step_slot(
     mean: [f64; 2],
     std: f64,
     label: bool,
-) -> StepResult {
+) -> Result<StepResult, sonic_models::Error> {
     let noise: [f64; 2] = [
         StandardNormal.sample(&mut slot.rng),
         StandardNormal.sample(&mut slot.rng),
@@ -1055,7 +1063,7 @@ fn step_slot(
         }
         None => ([0.0; 2], 1.0),
     };
-    let out = slot.env.step(Vector2::new(action[0], action[1]));
+    let out = slot.env.step(Vector2::new(action[0], action[1]))?;
     slot.state.actions.push(action);
     slot.state.mask = 1.0;
     let intrusion = out.cost;
@@ -1091,9 +1099,9 @@ fn step_slot(
         }
     });
     if finished.is_some() {
-        start_episode(slot, cfg, env);
+        start_episode(slot, cfg, env)?;
     }
-    StepResult {
+    Ok(StepResult {
         action,
         expert,
         expert_weight,
@@ -1101,5 +1109,5 @@ fn step_slot(
         reward,
         cost,
         finished,
-    }
+    })
 }

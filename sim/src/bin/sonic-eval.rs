@@ -10,6 +10,7 @@ use std::time::Instant;
 use anyhow::Context;
 use clap::Parser;
 use indicatif::{ProgressBar, ProgressStyle};
+use sonic_models::predict::PredictorConfig;
 use sonic_sim::ConfigError;
 use sonic_sim::eval::{evaluate, trace_episode};
 use sonic_sim::metrics::{TABLE_HEADER, table_row};
@@ -53,6 +54,10 @@ struct Args {
     /// Worker threads (default: all cores). Results do not depend on it.
     #[arg(long)]
     threads: Option<usize>,
+    /// The learned predictor (ONNX, `sonic-train gst`) behind an onnx:PATH policy; it must be the
+    /// one the policy was trained with (default: constant velocity).
+    #[arg(long)]
+    predictor: Option<PathBuf>,
     /// Draw episode EPISODE of test seed 0 to OUT (.png or .svg) instead of evaluating.
     #[arg(long, num_args = 2, value_names = ["EPISODE", "OUT"])]
     render: Option<Vec<String>>,
@@ -103,14 +108,18 @@ fn world_config(args: &Args) -> anyhow::Result<WorldConfig> {
 
 type PolicyFactory = Box<dyn Fn() -> Box<dyn RobotPolicy> + Sync>;
 
-fn policy_factory(name: &str) -> Result<PolicyFactory, ConfigError> {
+fn policy_factory(name: &str, predictor: Option<PathBuf>) -> Result<PolicyFactory, ConfigError> {
     if let Some(path) = name.strip_prefix("onnx:") {
         // A trained policy (sonic-train's export) behind the trainer's perception.
         let path = PathBuf::from(path);
-        sonic_sim::sonic_env::onnx_robot(&path)
+        let predictor = PredictorConfig {
+            model: predictor,
+            ..Default::default()
+        };
+        sonic_sim::sonic_env::onnx_robot(&path, &predictor)
             .map_err(|e| ConfigError::new("policy", name, format!("a loadable policy: {e}")))?;
         return Ok(Box::new(move || {
-            match sonic_sim::sonic_env::onnx_robot(&path) {
+            match sonic_sim::sonic_env::onnx_robot(&path, &predictor) {
                 Ok(p) => Box::new(p) as Box<dyn RobotPolicy>,
                 Err(_) => Box::new(sonic_sim::policy::StraightRobot),
             }
@@ -132,7 +141,7 @@ fn policy_factory(name: &str) -> Result<PolicyFactory, ConfigError> {
 
 fn run(args: &Args) -> anyhow::Result<()> {
     let cfg = world_config(args)?;
-    let make_policy = policy_factory(&args.policy)?;
+    let make_policy = policy_factory(&args.policy, args.predictor.clone())?;
     if args.seeds == 0 || args.episodes == 0 {
         return Err(ConfigError::new(
             "seeds/episodes",

@@ -34,6 +34,10 @@ struct Args {
     /// Use the two-leg person model of the LiDAR instead of circles.
     #[arg(long)]
     legs: bool,
+    /// A learned predictor (ONNX, `sonic-train gst`): two more columns with it in place of
+    /// constant velocity.
+    #[arg(long)]
+    predictor: Option<PathBuf>,
 }
 
 /// The font the simulator's renderer embeds (DejaVu Sans).
@@ -43,20 +47,34 @@ fn main() -> anyhow::Result<()> {
     let args = Args::parse();
     // Seeds 1000 + k: the test range of the reference is 1042 + 2k (A.3); any fixed range will do.
     let seeds = |n: u64| (0..n).map(|k| 1000 + k);
-    let mut rows = Vec::new();
-    for scenario in [Scenario::InDistribution, Scenario::Rushing] {
-        let mut h = Harness::new(scenario, args.steps);
+    let harness = |scenario, steps, model: &Option<PathBuf>| {
+        let mut h = Harness::new(scenario, steps);
         h.lidar.legs = args.legs;
-        rows.push((scenario, measure(&h, seeds(args.episodes))?));
+        h.perception.predictor.model.clone_from(model);
+        h
+    };
+    let mut predictors = vec![("CV", None)];
+    if let Some(p) = &args.predictor {
+        predictors.push(("GST", Some(p.clone())));
     }
-    let mut long = Harness::new(Scenario::InDistribution, args.long_steps);
-    long.lidar.legs = args.legs;
-    let long_sum = measure(&long, seeds(args.long_episodes))?;
+    let mut rows = Vec::new();
+    let mut longs = Vec::new();
+    let mut header = String::from("| Figure |");
+    for (name, model) in &predictors {
+        for scenario in [Scenario::InDistribution, Scenario::Rushing] {
+            let h = harness(scenario, args.steps, model);
+            rows.push(measure(&h, seeds(args.episodes))?);
+            header += &format!(" {}, {name} |", scenario.name());
+        }
+        let long = harness(Scenario::InDistribution, args.long_steps, model);
+        longs.push((*name, measure(&long, seeds(args.long_episodes))?));
+    }
 
-    println!("| Figure | In-distribution | Rushing |");
-    println!("|---|---|---|");
+    println!("{header}");
+    println!("|---{}", "|---".repeat(rows.len()));
     let both = |name: &str, f: &dyn Fn(&Summary) -> String| {
-        println!("| {name} | {} | {} |", f(&rows[0].1), f(&rows[1].1));
+        let cells: Vec<String> = rows.iter().map(|s| f(s)).collect();
+        println!("| {name} | {} |", cells.join(" | "));
     };
     both("Detector precision (people within 5 m, >= 3 beams)", &|s| {
         format!("{:.3}", s.detection.precision())
@@ -82,14 +100,14 @@ fn main() -> anyhow::Result<()> {
     both("Tracker mean velocity error", &|s| {
         format!("{:.3} m/s", s.tracking.vel_error_mps())
     });
-    both("CV predictor ADE / FDE, true state", &|s| {
+    both("Predictor ADE / FDE (1.25 s), true state", &|s| {
         format!(
             "{:.3} / {:.3} m",
             s.prediction_ground.ade_m(),
             s.prediction_ground.fde_m()
         )
     });
-    both("CV predictor ADE / FDE, tracks", &|s| {
+    both("Predictor ADE / FDE, tracks", &|s| {
         format!(
             "{:.3} / {:.3} m",
             s.prediction_perceived.ade_m(),
@@ -116,16 +134,18 @@ fn main() -> anyhow::Result<()> {
         cov(&s.coverage_truth)
     });
     println!();
-    println!(
-        "Long runs ({} x {} steps, in-distribution): DtACI coverage h=1..5, true state: {} ({} samples at h=5); at scoring time: {}; tracks vs own track: {}; tracks vs truth: {}",
-        long_sum.episodes,
-        args.long_steps,
-        cov(&long_sum.coverage_ground),
-        long_sum.coverage_ground.samples[PRED_STEPS - 1],
-        cov(&long_sum.coverage_ground_at_score),
-        cov(&long_sum.coverage_own),
-        cov(&long_sum.coverage_truth)
-    );
+    for (name, long_sum) in &longs {
+        println!(
+            "Long runs, {name} ({} x {} steps, in-distribution): DtACI coverage h=1..5, true state: {} ({} samples at h=5); at scoring time: {}; tracks vs own track: {}; tracks vs truth: {}",
+            long_sum.episodes,
+            args.long_steps,
+            cov(&long_sum.coverage_ground),
+            long_sum.coverage_ground.samples[PRED_STEPS - 1],
+            cov(&long_sum.coverage_ground_at_score),
+            cov(&long_sum.coverage_own),
+            cov(&long_sum.coverage_truth)
+        );
+    }
     println!(
         "Episodes: {} x {} steps per scenario, seeds 1000.., LiDAR {} model.",
         args.episodes,
@@ -136,7 +156,7 @@ fn main() -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.out_dir)
         .with_context(|| format!("creating {}", args.out_dir.display()))?;
     let path = args.out_dir.join("dtaci_one_person.png");
-    plot(&long_sum.first_episode_samples, &path)?;
+    plot(&longs[0].1.first_episode_samples, &path)?;
     println!("Plot: {}", path.display());
     Ok(())
 }

@@ -1,0 +1,467 @@
+//! The learned trajectory predictor (SoNIC w/ GST, sonic-reference B.2): a social-attention network
+//! trained by `sonic-train gst` and exported to ONNX, run here by tract behind [`Predictor`].
+//!
+//! Each person's input is the last [`HISTORY`] positions of its track, as [`FEATURES`] velocities
+//! (oldest first); the network attends over everyone present and returns [`PRED_STEPS`] positions
+//! relative to the current one. As in the reference, a person needs a position in the last two
+//! frames to get a learned prediction; anybody else (new, coasting or unreported) gets a
+//! stationary one, its current position repeated (B.2: "visible rows without a valid GST output keep
+//! the current relative position"). A history older than the person's first frame repeats its
+//! first position (zero velocity). The network sees the first [`ROWS`] reported tracks; any beyond
+//! them (false positives in a crowd of more than 20) are predicted stationary too.
+//!
+//! The file's graph: inputs `hist` [1, [`ROWS`], [`FEATURES`]] (m/s), `pairs` [1, ROWS, ROWS,
+//! [`PAIR_FEATURES`]] ([`Inputs::pairs`]), `mask` [1, ROWS] (1 for a row in use), output `future`
+//! [1, ROWS, 2 K] (m, from the current position). Its metadata holds `sonic.kind` = [`MODEL_KIND`], `sonic.dt_s` and
+//! `sonic.features_version` = [`FEATURES_VERSION`]; the predictor's identity, which a policy records
+//! and `sonicd` checks, is [`model_id`] of the file.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use nalgebra::Vector2;
+use tract_onnx::prelude::*;
+
+use crate::error::Error;
+use crate::predict::{PRED_STEPS, PersonPrediction, PredictionSet, Predictor};
+use crate::track::{MAX_TRACKS, TrackSet};
+
+/// Frames of history per person (sonic-reference B.2: obs_seq_len 5).
+pub const HISTORY: usize = 5;
+/// Input values per person: the velocities between consecutive history frames, x then y.
+pub const FEATURES: usize = 2 * (HISTORY - 1);
+/// People per forward pass (the policy's observation has as many rows).
+pub const ROWS: usize = 20;
+/// Output values per person.
+pub const OUTPUTS: usize = 2 * PRED_STEPS;
+/// Values per pair of people (i, j): j's position minus i's (x, y, over 4 m), j's last velocity
+/// minus i's (over 2 m/s) and their distance (over 4 m).
+pub const PAIR_FEATURES: usize = 5;
+/// Scale of the pair positions and distance.
+const POS_SCALE: f32 = 0.25;
+/// Scale of the pair velocities.
+const VEL_SCALE: f32 = 0.5;
+/// `sonic.kind` of a predictor file.
+pub const MODEL_KIND: &str = "gst-predictor";
+/// Version of the input features; a file written for another is refused.
+pub const FEATURES_VERSION: u32 = 1;
+
+/// Metadata keys of a predictor file.
+pub mod keys {
+    /// What the file is ([`super::MODEL_KIND`]).
+    pub const KIND: &str = "sonic.kind";
+    /// Time between frames, s.
+    pub const DT_S: &str = "sonic.dt_s";
+    /// Input feature version.
+    pub const FEATURES_VERSION: &str = "sonic.features_version";
+}
+
+/// One person's recent positions.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct History {
+    /// The track's identity.
+    pub id: u64,
+    /// Positions, newest first; frames before the first one repeat it.
+    pub pos: [Vector2<f64>; HISTORY],
+    /// Consecutive frames seen, at most [`HISTORY`].
+    pub frames: usize,
+}
+
+impl History {
+    /// Whether the person was seen in this frame and the one before (a learned prediction).
+    pub fn valid(&self) -> bool {
+        self.frames >= 2
+    }
+
+    /// The network's input for this person: velocities between consecutive frames, oldest first.
+    pub fn features(&self, dt_s: f64) -> [f32; FEATURES] {
+        let mut f = [0.0; FEATURES];
+        for k in 0..HISTORY - 1 {
+            // Slot k: from frame HISTORY-1-k (older) to HISTORY-2-k (newer).
+            let v = (self.pos[HISTORY - 2 - k] - self.pos[HISTORY - 1 - k]) / dt_s;
+            f[2 * k] = v.x as f32;
+            f[2 * k + 1] = v.y as f32;
+        }
+        f
+    }
+}
+
+/// The histories of the reported tracks, in the tracks' order. A track that is not reported in a
+/// frame loses its history.
+#[derive(Clone, Debug, Default)]
+pub struct Histories {
+    now: heapless::Vec<History, MAX_TRACKS>,
+    before: heapless::Vec<History, MAX_TRACKS>,
+}
+
+impl Histories {
+    /// Forgets everybody (episode start).
+    pub fn clear(&mut self) {
+        self.now.clear();
+        self.before.clear();
+    }
+
+    /// Takes this frame's tracks.
+    pub fn update(&mut self, tracks: &TrackSet) {
+        std::mem::swap(&mut self.now, &mut self.before);
+        self.now.clear();
+        for t in tracks.tracks.iter().filter(|t| t.reported) {
+            let h = match self.before.iter().find(|h| h.id == t.id) {
+                Some(old) => {
+                    let mut pos = [t.pos; HISTORY];
+                    pos[1..].copy_from_slice(&old.pos[..HISTORY - 1]);
+                    History {
+                        id: t.id,
+                        pos,
+                        frames: (old.frames + 1).min(HISTORY),
+                    }
+                }
+                None => History {
+                    id: t.id,
+                    pos: [t.pos; HISTORY],
+                    frames: 1,
+                },
+            };
+            let _ = self.now.push(h);
+        }
+    }
+
+    /// This frame's histories (reported tracks, in order).
+    pub fn rows(&self) -> &[History] {
+        &self.now
+    }
+}
+
+/// The network's inputs for one frame: the first [`ROWS`] histories, positions about the first
+/// row's (the network sees only differences).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Inputs {
+    /// [`History::features`] per row.
+    pub hist: [[f32; FEATURES]; ROWS],
+    /// Current position per row, m.
+    pub pos: [[f32; 2]; ROWS],
+    /// 1 for a row in use.
+    pub mask: [f32; ROWS],
+}
+
+impl Default for Inputs {
+    fn default() -> Self {
+        Self {
+            hist: [[0.0; FEATURES]; ROWS],
+            pos: [[0.0; 2]; ROWS],
+            mask: [0.0; ROWS],
+        }
+    }
+}
+
+impl Inputs {
+    /// The pair features of row `i` and row `j` ([`PAIR_FEATURES`]).
+    pub fn pair(&self, i: usize, j: usize) -> [f32; PAIR_FEATURES] {
+        let (pi, pj) = (self.pos[i], self.pos[j]);
+        let (vi, vj) = (&self.hist[i][FEATURES - 2..], &self.hist[j][FEATURES - 2..]);
+        let (dx, dy) = (pj[0] - pi[0], pj[1] - pi[1]);
+        [
+            dx * POS_SCALE,
+            dy * POS_SCALE,
+            (vj[0] - vi[0]) * VEL_SCALE,
+            (vj[1] - vi[1]) * VEL_SCALE,
+            dx.hypot(dy) * POS_SCALE,
+        ]
+    }
+
+    /// Every pair's features, row-major [i][j][feature], into `out` (ROWS^2 PAIR_FEATURES values).
+    pub fn pairs(&self, out: &mut [f32]) {
+        for (k, chunk) in out.chunks_exact_mut(PAIR_FEATURES).enumerate() {
+            chunk.copy_from_slice(&self.pair(k / ROWS, k % ROWS));
+        }
+    }
+
+    /// Fills the inputs from `rows` (only the first [`ROWS`] are used).
+    pub fn fill(&mut self, rows: &[History], dt_s: f64) {
+        *self = Self::default();
+        let origin = rows.first().map_or(Vector2::zeros(), |h| h.pos[0]);
+        for (i, h) in rows.iter().take(ROWS).enumerate() {
+            self.hist[i] = h.features(dt_s);
+            let p = h.pos[0] - origin;
+            self.pos[i] = [p.x as f32, p.y as f32];
+            self.mask[i] = 1.0;
+        }
+    }
+}
+
+/// FNV-1a of the file's bytes: the identity a policy trained on this predictor records.
+pub fn model_id(bytes: &[u8]) -> String {
+    let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+    for &b in bytes {
+        h ^= u64::from(b);
+        h = h.wrapping_mul(0x0100_0000_01b3);
+    }
+    format!("gst:{h:016x}")
+}
+
+/// The learned predictor (see the module documentation).
+#[derive(Debug)]
+pub struct GstPredictor {
+    plan: Arc<TypedRunnableModel>,
+    state: TypedSimpleState,
+    id: String,
+    dt_s: f64,
+    histories: Histories,
+    hist: Arc<Tensor>,
+    pairs: Arc<Tensor>,
+    mask: Arc<Tensor>,
+}
+
+impl Clone for GstPredictor {
+    fn clone(&self) -> Self {
+        Self {
+            plan: self.plan.clone(),
+            // Spawning from a plan that already ran once does not fail.
+            state: self.plan.spawn().expect("spawn a tract state"),
+            id: self.id.clone(),
+            dt_s: self.dt_s,
+            histories: self.histories.clone(),
+            hist: Arc::new((*self.hist).clone()),
+            pairs: Arc::new((*self.pairs).clone()),
+            mask: Arc::new((*self.mask).clone()),
+        }
+    }
+}
+
+fn model_err(path: &Path, message: impl std::fmt::Display) -> Error {
+    Error::Model {
+        path: path.display().to_string(),
+        message: message.to_string(),
+    }
+}
+
+fn run_err(message: impl std::fmt::Display) -> Error {
+    Error::Run {
+        stage: "gst predictor",
+        message: message.to_string(),
+    }
+}
+
+impl GstPredictor {
+    /// Loads, checks and plans the file at `path`; `dt_s` is the pipeline's frame period, which
+    /// must be the one the network was trained at.
+    pub fn load(path: &Path, dt_s: f64) -> Result<Self, Error> {
+        let bytes = std::fs::read(path).map_err(|e| model_err(path, e))?;
+        let proto = onnx()
+            .proto_model_for_read(&mut bytes.as_slice())
+            .map_err(|e| model_err(path, format!("{e:#}")))?;
+        let meta = |key: &str| {
+            proto
+                .metadata_props
+                .iter()
+                .find(|e| e.key == key)
+                .map(|e| e.value.clone())
+        };
+        let expect = |key: &str, ok: bool, want: String| {
+            if ok {
+                Ok(())
+            } else {
+                Err(model_err(
+                    path,
+                    format!("metadata `{key}` is {:?}, expected {want}", meta(key)),
+                ))
+            }
+        };
+        expect(
+            keys::KIND,
+            meta(keys::KIND).as_deref() == Some(MODEL_KIND),
+            MODEL_KIND.into(),
+        )?;
+        expect(
+            keys::FEATURES_VERSION,
+            meta(keys::FEATURES_VERSION) == Some(FEATURES_VERSION.to_string()),
+            FEATURES_VERSION.to_string(),
+        )?;
+        let file_dt = meta(keys::DT_S).and_then(|v| v.parse::<f64>().ok());
+        expect(
+            keys::DT_S,
+            file_dt.is_some_and(|d| (d - dt_s).abs() < 1e-9),
+            format!("{dt_s} (predictor.step_dt_s)"),
+        )?;
+        let plan = onnx()
+            .model_for_proto_model(&proto)
+            .and_then(|m| m.with_input_fact(0, f32::fact([1, ROWS, FEATURES]).into()))
+            .and_then(|m| m.with_input_fact(1, f32::fact([1, ROWS, ROWS, PAIR_FEATURES]).into()))
+            .and_then(|m| m.with_input_fact(2, f32::fact([1, ROWS]).into()))
+            .and_then(|m| m.into_optimized())
+            .and_then(|m| m.into_runnable())
+            .map_err(|e| model_err(path, format!("{e:#}")))?;
+        let state = plan
+            .spawn()
+            .map_err(|e| model_err(path, format!("{e:#}")))?;
+        let zeros = |shape: &[usize]| Tensor::zero::<f32>(shape).map(Arc::new);
+        Ok(Self {
+            plan,
+            state,
+            id: model_id(&bytes),
+            dt_s,
+            histories: Histories::default(),
+            hist: zeros(&[1, ROWS, FEATURES]).map_err(|e| model_err(path, e))?,
+            pairs: zeros(&[1, ROWS, ROWS, PAIR_FEATURES]).map_err(|e| model_err(path, e))?,
+            mask: zeros(&[1, ROWS]).map_err(|e| model_err(path, e))?,
+        })
+    }
+
+    /// The predictor's identity ([`model_id`] of its file).
+    pub fn id(&self) -> &str {
+        &self.id
+    }
+
+    /// Forgets every history (episode start).
+    pub fn reset(&mut self) {
+        self.histories.clear();
+    }
+
+    /// Runs the network on `inputs`: [`OUTPUTS`] values per row, m from the current position.
+    pub fn forward(&mut self, inputs: &Inputs) -> Result<[[f32; OUTPUTS]; ROWS], Error> {
+        fn fill(t: &mut Arc<Tensor>, f: impl FnOnce(&mut [f32])) -> Result<(), Error> {
+            // tract has dropped its reference after the last run: the buffer is ours to refill.
+            let t = Arc::get_mut(t).ok_or_else(|| run_err("input tensor still shared"))?;
+            let mut view = t.try_as_plain_ram_mut().map_err(run_err)?;
+            f(view.as_slice_mut::<f32>().map_err(run_err)?);
+            Ok(())
+        }
+        fill(&mut self.hist, |s| {
+            s.copy_from_slice(inputs.hist.as_flattened())
+        })?;
+        fill(&mut self.pairs, |s| inputs.pairs(s))?;
+        fill(&mut self.mask, |s| s.copy_from_slice(&inputs.mask))?;
+        let outputs = self
+            .state
+            .run(tvec!(
+                TValue::from_const(self.hist.clone()),
+                TValue::from_const(self.pairs.clone()),
+                TValue::from_const(self.mask.clone())
+            ))
+            .map_err(|e| run_err(format!("{e:#}")))?;
+        let future = outputs
+            .first()
+            .ok_or_else(|| run_err("no output"))?
+            .try_as_plain_ram()
+            .and_then(|v| v.as_slice::<f32>())
+            .map_err(run_err)?;
+        if future.len() != ROWS * OUTPUTS {
+            return Err(run_err(format!(
+                "output has {} values, expected {}",
+                future.len(),
+                ROWS * OUTPUTS
+            )));
+        }
+        let mut out = [[0.0; OUTPUTS]; ROWS];
+        for (i, (o, f)) in out.iter_mut().zip(future.chunks(OUTPUTS)).enumerate() {
+            if let Some(k) = f.iter().position(|v| !v.is_finite()) {
+                return Err(run_err(format!("output row {i} value {k} is {}", f[k])));
+            }
+            o.copy_from_slice(f);
+        }
+        Ok(out)
+    }
+}
+
+impl Predictor for GstPredictor {
+    fn step(&mut self, tracks: &TrackSet, out: &mut PredictionSet) -> Result<(), Error> {
+        out.stamp_s = tracks.stamp_s;
+        out.people.clear();
+        self.histories.update(tracks);
+        let mut inputs = Inputs::default();
+        inputs.fill(self.histories.rows(), self.dt_s);
+        let learned = self.forward(&inputs)?;
+        let rows = self.histories.rows();
+        for t in &tracks.tracks {
+            let mut future = [t.pos; PRED_STEPS];
+            let row = rows.iter().take(ROWS).position(|h| h.id == t.id);
+            if let Some(r) = row.filter(|&r| rows[r].valid()) {
+                for (k, f) in future.iter_mut().enumerate() {
+                    let d = &learned[r][2 * k..2 * k + 2];
+                    *f = t.pos + Vector2::new(f64::from(d[0]), f64::from(d[1]));
+                }
+            }
+            let _ = out.people.push(PersonPrediction {
+                id: t.id,
+                pos: t.pos,
+                radius_m: t.radius_m,
+                observed: t.observed,
+                reported: t.reported,
+                future,
+            });
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::track::Track;
+
+    fn frame(people: &[(u64, f64)]) -> TrackSet {
+        let mut t = TrackSet::default();
+        for &(id, x) in people {
+            t.tracks
+                .push(Track {
+                    id,
+                    pos: Vector2::new(x, 0.0),
+                    reported: true,
+                    ..Default::default()
+                })
+                .unwrap();
+        }
+        t
+    }
+
+    #[test]
+    fn histories_shift_backfill_and_forget_the_absent() {
+        let mut h = Histories::default();
+        h.update(&frame(&[(1, 0.0)]));
+        assert_eq!(h.rows()[0].frames, 1);
+        assert!(!h.rows()[0].valid());
+        assert_eq!(h.rows()[0].features(0.25), [0.0; FEATURES]);
+        h.update(&frame(&[(1, 0.5), (2, 3.0)]));
+        let one = h.rows()[0];
+        assert!(one.valid() && !h.rows()[1].valid());
+        // Newest velocity last: 0.5 m in 0.25 s; the backfilled frames give 0.
+        let mut want = [0.0; FEATURES];
+        want[FEATURES - 2] = 2.0;
+        assert_eq!(one.features(0.25), want);
+        for k in 2..HISTORY + 2 {
+            h.update(&frame(&[(1, 0.5 * k as f64)]));
+        }
+        assert_eq!(h.rows()[0].frames, HISTORY);
+        let full: Vec<f32> = (0..FEATURES)
+            .map(|i| if i % 2 == 0 { 2.0 } else { 0.0 })
+            .collect();
+        assert_eq!(h.rows()[0].features(0.25).to_vec(), full);
+        // Person 1 is missing for one frame: it starts again from one frame.
+        h.update(&frame(&[(2, 3.0)]));
+        h.update(&frame(&[(1, 3.0)]));
+        assert_eq!(h.rows()[0].frames, 1);
+    }
+
+    #[test]
+    fn inputs_are_relative_to_the_first_row_and_masked() {
+        let mut h = Histories::default();
+        h.update(&frame(&[(1, 10.0), (2, 12.0)]));
+        let mut inputs = Inputs::default();
+        inputs.fill(h.rows(), 0.25);
+        assert_eq!(inputs.pos[0], [0.0, 0.0]);
+        assert_eq!(inputs.pos[1], [2.0, 0.0]);
+        assert_eq!(&inputs.mask[..3], &[1.0, 1.0, 0.0]);
+    }
+
+    #[test]
+    fn model_ids_differ_with_the_bytes() {
+        assert_ne!(model_id(b"abc"), model_id(b"abd"));
+        assert!(model_id(b"").starts_with("gst:"));
+    }
+
+    #[test]
+    fn a_missing_file_names_its_path() {
+        let err = GstPredictor::load(Path::new("/nonexistent/gst.onnx"), 0.25).unwrap_err();
+        assert!(err.to_string().contains("/nonexistent/gst.onnx"), "{err}");
+    }
+}
