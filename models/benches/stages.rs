@@ -94,7 +94,7 @@ fn stages(c: &mut Criterion) {
     // The shipped learned predictor on 20 people, every one with a full history after warm-up.
     let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/gst-s42.onnx");
     let mut gst = sonic_models::gst::GstPredictor::load(&model, common::DT_S).unwrap();
-    let frames = common::track_frames(&mut common::walkers());
+    let frames = track_frames(&mut common::walkers());
     let mut k = 0;
     c.bench_function("predict_gst_20_people", |b| {
         b.iter(|| {
@@ -155,6 +155,18 @@ fn stages(c: &mut Criterion) {
             t += 1;
         })
     });
+}
+
+/// `TICKS` ticks of every walker as a reported track, advancing `walkers` by one tick before each.
+fn track_frames(walkers: &mut sonic_models::synthetic::Walkers) -> Vec<TrackSet> {
+    (0..TICKS)
+        .map(|_| {
+            walkers.advance(common::DT_S);
+            let mut t = TrackSet::default();
+            walkers.tracks(&mut t);
+            t
+        })
+        .collect()
 }
 
 criterion_group!(benches, stages);

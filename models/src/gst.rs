@@ -1,14 +1,14 @@
 //! The learned trajectory predictor (SoNIC w/ GST, sonic-reference B.2): a social-attention network
 //! trained by `sonic-train gst` and exported to ONNX, run here by tract behind [`Predictor`].
 //!
-//! Each person's input is the last [`HISTORY`] positions of its track, as [`FEATURES`] velocities
-//! (oldest first); the network attends over everyone present and returns [`PRED_STEPS`] positions
-//! relative to the current one. As in the reference, a person needs a position in the last two
-//! frames to get a learned prediction; anybody else (new, coasting or unreported) gets a
-//! stationary one, its current position repeated (B.2: "visible rows without a valid GST output keep
-//! the current relative position"). A history older than the person's first frame repeats its
-//! first position (zero velocity). The network sees the first [`ROWS`] reported tracks; any beyond
-//! them (false positives in a crowd of more than 20) are predicted stationary too.
+//! Each person's input is its track's velocity in the last [`HISTORY`] frames (sonic-reference
+//! B.2: 5 observed frames; the tracker's filtered velocity, not differences of its noisy positions;
+//! frames before the first one repeat the first velocity); the network attends over everyone
+//! present and returns [`PRED_STEPS`] positions relative to the current one. As in the reference, a
+//! person needs to be seen in this frame and the last one to get a learned prediction. Anybody else
+//! (new, unreported, or beyond the first [`ROWS`] reported tracks) gets the constant-velocity one
+//! from its track: the reference keeps such a person's current position repeated (B.2), a worse
+//! guess whenever the track has a velocity (our fix).
 //!
 //! The file's graph: inputs `hist` [1, [`ROWS`], [`FEATURES`]] (m/s), `pairs` [1, ROWS, ROWS,
 //! [`PAIR_FEATURES`]] ([`Inputs::pairs`]), `mask` [1, ROWS] (1 for a row in use), output `future`
@@ -23,13 +23,13 @@ use nalgebra::Vector2;
 use tract_onnx::prelude::*;
 
 use crate::error::Error;
-use crate::predict::{PRED_STEPS, PersonPrediction, PredictionSet, Predictor};
+use crate::predict::{PRED_STEPS, PersonPrediction, PredictionSet, Predictor, constant_velocity};
 use crate::track::{MAX_TRACKS, TrackSet};
 
 /// Frames of history per person (sonic-reference B.2: obs_seq_len 5).
 pub const HISTORY: usize = 5;
-/// Input values per person: the velocities between consecutive history frames, x then y.
-pub const FEATURES: usize = 2 * (HISTORY - 1);
+/// Input values per person: its velocity in each history frame, x then y, oldest first.
+pub const FEATURES: usize = 2 * HISTORY;
 /// People per forward pass (the policy's observation has as many rows).
 pub const ROWS: usize = 20;
 /// Output values per person.
@@ -44,7 +44,7 @@ const VEL_SCALE: f32 = 0.5;
 /// `sonic.kind` of a predictor file.
 pub const MODEL_KIND: &str = "gst-predictor";
 /// Version of the input features; a file written for another is refused.
-pub const FEATURES_VERSION: u32 = 1;
+pub const FEATURES_VERSION: u32 = 2;
 
 /// Metadata keys of a predictor file.
 pub mod keys {
@@ -56,13 +56,15 @@ pub mod keys {
     pub const FEATURES_VERSION: &str = "sonic.features_version";
 }
 
-/// One person's recent positions.
+/// One person's recent states.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct History {
     /// The track's identity.
     pub id: u64,
-    /// Positions, newest first; frames before the first one repeat it.
-    pub pos: [Vector2<f64>; HISTORY],
+    /// Current position.
+    pub pos: Vector2<f64>,
+    /// The track's velocity in each frame, newest first; frames before the first one repeat it.
+    pub vel: [Vector2<f64>; HISTORY],
     /// Consecutive frames seen, at most [`HISTORY`].
     pub frames: usize,
 }
@@ -73,12 +75,10 @@ impl History {
         self.frames >= 2
     }
 
-    /// The network's input for this person: velocities between consecutive frames, oldest first.
-    pub fn features(&self, dt_s: f64) -> [f32; FEATURES] {
+    /// The network's input for this person: its velocities, oldest first.
+    pub fn features(&self) -> [f32; FEATURES] {
         let mut f = [0.0; FEATURES];
-        for k in 0..HISTORY - 1 {
-            // Slot k: from frame HISTORY-1-k (older) to HISTORY-2-k (newer).
-            let v = (self.pos[HISTORY - 2 - k] - self.pos[HISTORY - 1 - k]) / dt_s;
+        for (k, v) in self.vel.iter().rev().enumerate() {
             f[2 * k] = v.x as f32;
             f[2 * k + 1] = v.y as f32;
         }
@@ -108,17 +108,19 @@ impl Histories {
         for t in tracks.tracks.iter().filter(|t| t.reported) {
             let h = match self.before.iter().find(|h| h.id == t.id) {
                 Some(old) => {
-                    let mut pos = [t.pos; HISTORY];
-                    pos[1..].copy_from_slice(&old.pos[..HISTORY - 1]);
+                    let mut vel = [t.vel; HISTORY];
+                    vel[1..].copy_from_slice(&old.vel[..HISTORY - 1]);
                     History {
                         id: t.id,
-                        pos,
+                        pos: t.pos,
+                        vel,
                         frames: (old.frames + 1).min(HISTORY),
                     }
                 }
                 None => History {
                     id: t.id,
-                    pos: [t.pos; HISTORY],
+                    pos: t.pos,
+                    vel: [t.vel; HISTORY],
                     frames: 1,
                 },
             };
@@ -177,12 +179,12 @@ impl Inputs {
     }
 
     /// Fills the inputs from `rows` (only the first [`ROWS`] are used).
-    pub fn fill(&mut self, rows: &[History], dt_s: f64) {
+    pub fn fill(&mut self, rows: &[History]) {
         *self = Self::default();
-        let origin = rows.first().map_or(Vector2::zeros(), |h| h.pos[0]);
+        let origin = rows.first().map_or(Vector2::zeros(), |h| h.pos);
         for (i, h) in rows.iter().take(ROWS).enumerate() {
-            self.hist[i] = h.features(dt_s);
-            let p = h.pos[0] - origin;
+            self.hist[i] = h.features();
+            let p = h.pos - origin;
             self.pos[i] = [p.x as f32, p.y as f32];
             self.mask[i] = 1.0;
         }
@@ -369,18 +371,18 @@ impl Predictor for GstPredictor {
         out.people.clear();
         self.histories.update(tracks);
         let mut inputs = Inputs::default();
-        inputs.fill(self.histories.rows(), self.dt_s);
+        inputs.fill(self.histories.rows());
         let learned = self.forward(&inputs)?;
         let rows = self.histories.rows();
         for t in &tracks.tracks {
-            let mut future = [t.pos; PRED_STEPS];
             let row = rows.iter().take(ROWS).position(|h| h.id == t.id);
-            if let Some(r) = row.filter(|&r| rows[r].valid()) {
-                for (k, f) in future.iter_mut().enumerate() {
+            let future = match row.filter(|&r| rows[r].valid()) {
+                Some(r) => std::array::from_fn(|k| {
                     let d = &learned[r][2 * k..2 * k + 2];
-                    *f = t.pos + Vector2::new(f64::from(d[0]), f64::from(d[1]));
-                }
-            }
+                    t.pos + Vector2::new(f64::from(d[0]), f64::from(d[1]))
+                }),
+                None => constant_velocity(t.pos, t.vel, self.dt_s),
+            };
             let _ = out.people.push(PersonPrediction {
                 id: t.id,
                 pos: t.pos,
@@ -406,6 +408,7 @@ mod tests {
                 .push(Track {
                     id,
                     pos: Vector2::new(x, 0.0),
+                    vel: Vector2::new(x, 1.0),
                     reported: true,
                     ..Default::default()
                 })
@@ -417,25 +420,25 @@ mod tests {
     #[test]
     fn histories_shift_backfill_and_forget_the_absent() {
         let mut h = Histories::default();
-        h.update(&frame(&[(1, 0.0)]));
+        h.update(&frame(&[(1, 0.5)]));
         assert_eq!(h.rows()[0].frames, 1);
         assert!(!h.rows()[0].valid());
-        assert_eq!(h.rows()[0].features(0.25), [0.0; FEATURES]);
-        h.update(&frame(&[(1, 0.5), (2, 3.0)]));
+        // Frames before the first repeat its velocity; oldest first.
+        let first: Vec<f32> = (0..FEATURES).map(|i| [0.5, 1.0][i % 2]).collect();
+        assert_eq!(h.rows()[0].features().to_vec(), first);
+        h.update(&frame(&[(1, 2.0), (2, 3.0)]));
         let one = h.rows()[0];
         assert!(one.valid() && !h.rows()[1].valid());
-        // Newest velocity last: 0.5 m in 0.25 s; the backfilled frames give 0.
-        let mut want = [0.0; FEATURES];
-        want[FEATURES - 2] = 2.0;
-        assert_eq!(one.features(0.25), want);
-        for k in 2..HISTORY + 2 {
-            h.update(&frame(&[(1, 0.5 * k as f64)]));
+        assert_eq!(one.features()[FEATURES - 2..], [2.0, 1.0]);
+        assert_eq!(one.features()[FEATURES - 4..FEATURES - 2], [0.5, 1.0]);
+        for k in 0..HISTORY {
+            h.update(&frame(&[(1, k as f64)]));
         }
         assert_eq!(h.rows()[0].frames, HISTORY);
         let full: Vec<f32> = (0..FEATURES)
-            .map(|i| if i % 2 == 0 { 2.0 } else { 0.0 })
+            .map(|i| [(i / 2) as f32, 1.0][i % 2])
             .collect();
-        assert_eq!(h.rows()[0].features(0.25).to_vec(), full);
+        assert_eq!(h.rows()[0].features().to_vec(), full);
         // Person 1 is missing for one frame: it starts again from one frame.
         h.update(&frame(&[(2, 3.0)]));
         h.update(&frame(&[(1, 3.0)]));
@@ -447,10 +450,12 @@ mod tests {
         let mut h = Histories::default();
         h.update(&frame(&[(1, 10.0), (2, 12.0)]));
         let mut inputs = Inputs::default();
-        inputs.fill(h.rows(), 0.25);
+        inputs.fill(h.rows());
         assert_eq!(inputs.pos[0], [0.0, 0.0]);
         assert_eq!(inputs.pos[1], [2.0, 0.0]);
         assert_eq!(&inputs.mask[..3], &[1.0, 1.0, 0.0]);
+        // Pair (0, 1): 2 m apart along x, velocities 10 and 12 m/s along x.
+        assert_eq!(inputs.pair(0, 1), [0.5, 0.0, 1.0, 0.0, 0.5]);
     }
 
     #[test]

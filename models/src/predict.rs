@@ -147,6 +147,15 @@ impl PredictorConfig {
     }
 }
 
+/// `pos + k dt vel`, k = 1..K (the paper's constant-velocity prediction).
+pub(crate) fn constant_velocity(
+    pos: Vector2<f64>,
+    vel: Vector2<f64>,
+    dt_s: f64,
+) -> [Vector2<f64>; PRED_STEPS] {
+    std::array::from_fn(|k| pos + vel * ((k + 1) as f64 * dt_s))
+}
+
 /// The constant-velocity predictor.
 #[derive(Clone, Debug)]
 pub struct ConstantVelocity {
@@ -168,11 +177,7 @@ impl Predictor for ConstantVelocity {
         out.stamp_s = tracks.stamp_s;
         out.people.clear();
         for t in &tracks.tracks {
-            let mut future = [Vector2::zeros(); PRED_STEPS];
-            for (k, f) in future.iter_mut().enumerate() {
-                // Paper: p_{h,k} = p_h + k dt v_h.
-                *f = t.pos + t.vel * ((k + 1) as f64 * self.step_dt_s);
-            }
+            let future = constant_velocity(t.pos, t.vel, self.step_dt_s);
             let _ = out.people.push(PersonPrediction {
                 id: t.id,
                 pos: t.pos,

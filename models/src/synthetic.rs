@@ -126,4 +126,19 @@ impl Walkers {
             let _ = out.push((p, r));
         }
     }
+
+    /// Every walker as a measured, reported track with its index as id (ground-truth tracks).
+    pub fn tracks(&self, out: &mut crate::track::TrackSet) {
+        out.tracks.clear();
+        for (i, &(pos, vel, radius_m)) in self.people.iter().enumerate() {
+            let _ = out.tracks.push(crate::track::Track {
+                id: i as u64,
+                pos,
+                vel,
+                radius_m,
+                observed: true,
+                reported: true,
+            });
+        }
+    }
 }

@@ -151,7 +151,7 @@ fn counted(f: impl FnOnce()) -> usize {
 fn the_learned_predictor_allocates_only_inside_tract() {
     use sonic_models::gst::{GstPredictor, Histories, Inputs};
     use sonic_models::predict::{PredictionSet, Predictor};
-    use sonic_models::track::{Track, TrackSet};
+    use sonic_models::track::TrackSet;
 
     let model = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("assets/gst-s42.onnx");
     let mut gst = GstPredictor::load(&model, 0.25).unwrap();
@@ -161,17 +161,7 @@ fn the_learned_predictor_allocates_only_inside_tract() {
     let mut out = PredictionSet::default();
     let frame = |walkers: &mut Walkers, tracks: &mut TrackSet| {
         walkers.advance(0.25);
-        tracks.tracks.clear();
-        for (i, &(pos, vel, radius_m)) in walkers.people.iter().enumerate() {
-            let _ = tracks.tracks.push(Track {
-                id: i as u64,
-                pos,
-                vel,
-                radius_m,
-                observed: true,
-                reported: true,
-            });
-        }
+        walkers.tracks(tracks);
     };
     for _ in 0..10 {
         frame(&mut walkers, &mut tracks);
@@ -181,7 +171,7 @@ fn the_learned_predictor_allocates_only_inside_tract() {
     let mut histories = Histories::default();
     histories.update(&tracks);
     let mut inputs = Inputs::default();
-    inputs.fill(histories.rows(), 0.25);
+    inputs.fill(histories.rows());
     let tract_only = counted(|| {
         gst.forward(&inputs).unwrap();
     });

@@ -140,7 +140,7 @@ pub fn episode_scenes(world: &mut World, seed: u64, dt_s: f64) -> Vec<Scene> {
             scored: [0.0; ROWS],
             target: [[0.0; OUTPUTS]; ROWS],
         };
-        scene.inputs.fill(rows, dt_s);
+        scene.inputs.fill(rows);
         for (i, h) in rows.iter().take(ROWS).enumerate() {
             let future: Option<Vec<Vector2<f64>>> = (1..=PRED_STEPS)
                 .map(|k| {
@@ -151,7 +151,7 @@ pub fn episode_scenes(world: &mut World, seed: u64, dt_s: f64) -> Vec<Scene> {
             if let Some(future) = future.filter(|_| h.valid()) {
                 scene.scored[i] = 1.0;
                 for (k, p) in future.iter().enumerate() {
-                    let d = p - h.pos[0];
+                    let d = p - h.pos;
                     scene.target[i][2 * k] = d.x as f32;
                     scene.target[i][2 * k + 1] = d.y as f32;
                 }
@@ -188,6 +188,14 @@ pub fn write_scenes(scenes: &[Scene], path: &Path) -> Result<(), GstError> {
     let file = std::fs::File::create(path).map_err(|e| file_err(path, e))?;
     let mut w = BufWriter::new(file);
     let mut put = |bytes: &[u8]| w.write_all(bytes).map_err(|e| file_err(path, e));
+    write_body(scenes, &mut put)?;
+    w.flush().map_err(|e| file_err(path, e))
+}
+
+fn write_body(
+    scenes: &[Scene],
+    put: &mut impl FnMut(&[u8]) -> Result<(), GstError>,
+) -> Result<(), GstError> {
     put(MAGIC)?;
     put(&(scenes.len() as u64).to_le_bytes())?;
     for s in scenes {
@@ -205,8 +213,7 @@ pub fn write_scenes(scenes: &[Scene], path: &Path) -> Result<(), GstError> {
             }
         }
     }
-    drop(put);
-    w.flush().map_err(|e| file_err(path, e))
+    Ok(())
 }
 
 /// Reads the scenes [`write_scenes`] wrote.
@@ -877,15 +884,19 @@ mod tests {
         tracks.tracks.push(track(1, 0.0)).unwrap();
         let mut out = sonic_models::predict::PredictionSet::default();
         p.step(&tracks, &mut out).unwrap();
-        let stationary = |q: &sonic_models::predict::PersonPrediction| {
-            q.future.iter().all(|f| (f - q.pos).norm() == 0.0)
+        // Constant velocity: 1 m/s along x, 0.25 s a step.
+        let cv = |q: &sonic_models::predict::PersonPrediction| {
+            q.future
+                .iter()
+                .enumerate()
+                .all(|(k, f)| (f - q.pos - Vector2::new(0.25 * (k + 1) as f64, 0.0)).norm() < 1e-12)
         };
-        assert!(stationary(&out.people[0]), "one frame: stationary");
+        assert!(cv(&out.people[0]), "one frame: constant velocity");
         tracks.tracks[0] = track(1, 0.25);
         tracks.tracks.push(track(2, 3.0)).unwrap();
         p.step(&tracks, &mut out).unwrap();
-        assert!(!stationary(&out.people[0]), "two frames: learned");
-        assert!(stationary(&out.people[1]), "a newcomer: stationary");
+        assert!(!cv(&out.people[0]), "two frames: learned");
+        assert!(cv(&out.people[1]), "a newcomer: constant velocity");
     }
 
     #[test]
@@ -911,46 +922,49 @@ mod tests {
     }
 
     #[test]
-    fn training_lowers_the_validation_error_and_resumes() {
+    fn training_fits_the_training_scenes_and_resumes() {
         let dir = std::env::temp_dir().join(format!("sonic-gst-{}-train", std::process::id()));
         let data = dir.join("data");
         std::fs::create_dir_all(&data).unwrap();
-        let all = scenes(160);
-        write_scenes(&all[..128], &data.join(Split::Train.file())).unwrap();
-        write_scenes(&all[128..], &data.join(Split::Validation.file())).unwrap();
+        // People who walk 1.5 times as fast as their last velocity says: far from constant
+        // velocity, and learnable from the inputs (rotations keep it so).
+        let mut all = scenes(120);
+        for s in &mut all {
+            for (t, h) in s.target.iter_mut().zip(&s.inputs.hist) {
+                for (i, x) in t.iter_mut().enumerate() {
+                    *x = 1.5 * h[FEATURES - 2 + i % 2] * 0.25 * (i / 2 + 1) as f32;
+                }
+            }
+        }
+        write_scenes(&all[..96], &data.join(Split::Train.file())).unwrap();
+        write_scenes(&all[96..], &data.join(Split::Validation.file())).unwrap();
         let cfg = GstTrainConfig {
-            epochs: 2,
-            batch: 16,
+            epochs: 4,
+            batch: 8,
             lr: 3e-3,
             ..Default::default()
         };
         let run = dir.join("run");
-        let one = GstTrainConfig {
-            epochs: 1,
+        let ck = train(&cfg, &data, &run, |_, _, _| {}).unwrap();
+        assert_eq!((ck.epochs_done, ck.validation.len()), (4, 4));
+        // The same config resumes (nothing left to do); another one is refused.
+        let again = train(&cfg, &data, &run, |_, _, _| panic!("no step to take")).unwrap();
+        assert_eq!(again.epochs_done, 4);
+        let other = GstTrainConfig {
+            epochs: 5,
             ..cfg.clone()
         };
-        // A different config in the same directory is refused; the same one resumes.
-        train(&one, &data, &run, |_, _, _| {}).unwrap();
-        assert!(train(&cfg, &data, &run, |_, _, _| {}).is_err());
-        let ck = train(&one, &data, &run, |_, _, _| {}).unwrap();
-        assert_eq!(ck.epochs_done, 1);
-        let fresh = evaluate(
-            &GstNet::new(cfg.seed, &Device::flex()),
-            &all[128..],
-            0.25,
-            &Device::flex(),
-        );
-        let trained = evaluate(
-            &network(&ck.best.unwrap().1, &Device::flex()),
-            &all[128..],
-            0.25,
-            &Device::flex(),
-        );
+        assert!(train(&other, &data, &run, |_, _, _| {}).is_err());
+        let dev = Device::flex();
+        let fresh = evaluate(&GstNet::new(cfg.seed, &dev), &all[..96], 0.25, &dev);
+        let params: Vec<FlatParam> = ck.params.clone();
+        let trained = evaluate(&network(&params, &dev), &all[..96], 0.25, &dev);
         assert!(
-            trained.0[0] < fresh.0[0],
-            "ADE {} after training, {} before",
+            trained.0[0] < 0.5 * fresh.0[0],
+            "training ADE {} after training, {} before",
             trained.0[0],
             fresh.0[0]
         );
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -621,7 +621,7 @@ impl Trainer {
         )
     }
 
-    fn rollout(&mut self) -> Result<(Rollout, Vec<[f32; OBS_LEN]>, f64, f64), TrainError> {
+    fn rollout(&mut self) -> Result<RolloutOut, TrainError> {
         let e = self.cfg.ppo.num_envs;
         let t_len = self.cfg.ppo.rollout_len;
         let g = self.cfg.net.gru;
@@ -994,6 +994,9 @@ fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), TrainError> {
     std::fs::write(&tmp, bytes).map_err(|e| ckpt_err(&tmp, e))?;
     std::fs::rename(&tmp, path).map_err(|e| ckpt_err(path, e))
 }
+
+/// A rollout, the observations after its last step, and its sim and act seconds.
+type RolloutOut = (Rollout, Vec<[f32; OBS_LEN]>, f64, f64);
 
 struct StepResult {
     action: [f64; 2],

@@ -6,7 +6,6 @@ use rand_chacha::ChaCha8Rng;
 use sonic_models::Scan;
 use sonic_models::predict::{PersonPrediction, PredictionSet};
 use sonic_models::synthetic::{Noise, Scene, Walkers, cast};
-use sonic_models::track::{Track, TrackSet};
 
 /// People in every scene.
 pub const PEOPLE: usize = 20;
@@ -76,27 +75,6 @@ pub fn prediction_frames(walkers: &mut Walkers) -> Vec<PredictionSet> {
             let mut s = PredictionSet::default();
             predict(walkers, &mut s);
             s
-        })
-        .collect()
-}
-
-/// `TICKS` ticks of every walker as a reported track, advancing `walkers` by one tick before each.
-pub fn track_frames(walkers: &mut Walkers) -> Vec<TrackSet> {
-    (0..TICKS)
-        .map(|_| {
-            walkers.advance(DT_S);
-            let mut t = TrackSet::default();
-            for (i, &(pos, vel, radius_m)) in walkers.people.iter().enumerate() {
-                let _ = t.tracks.push(Track {
-                    id: i as u64,
-                    pos,
-                    vel,
-                    radius_m,
-                    observed: true,
-                    reported: true,
-                });
-            }
-            t
         })
         .collect()
 }

@@ -71,9 +71,9 @@ fn main() -> anyhow::Result<()> {
     }
 
     println!("{header}");
-    println!("|---{}", "|---".repeat(rows.len()));
+    println!("|---{}|", "|---".repeat(rows.len()));
     let both = |name: &str, f: &dyn Fn(&Summary) -> String| {
-        let cells: Vec<String> = rows.iter().map(|s| f(s)).collect();
+        let cells: Vec<String> = rows.iter().map(f).collect();
         println!("| {name} | {} |", cells.join(" | "));
     };
     both("Detector precision (people within 5 m, >= 3 beams)", &|s| {
