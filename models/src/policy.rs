@@ -224,8 +224,8 @@ impl OnnxPolicy {
             key: keys::PREDICTOR,
             found: Some(self.predictor().to_owned()),
             expected: format!(
-                "{configured}, the configured predictor (set perception.predictor.model to the \
-                 file the policy was trained with)"
+                "{configured}, the configured predictor (configure the one the policy was \
+                 trained with: perception.predictor.model for sonicd, --predictor for sonic-eval)"
             ),
         })
     }
