@@ -13,6 +13,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
+use sonic_models::policy::PolicyError;
 use sonic_sim::lidar::LidarConfig;
 use sonic_sim::metrics::{Summary, TABLE_HEADER, table_row};
 use sonic_sim::world::{Scenario, WorldConfig};
@@ -132,7 +133,15 @@ fn main() -> ExitCode {
             let bad_input = e.downcast_ref::<sonicd::config::ConfigError>().is_some()
                 || e.downcast_ref::<sonic_sim::ConfigError>().is_some()
                 || e.downcast_ref::<sonicd::replay::ReplayError>().is_some()
-                || e.downcast_ref::<sonicd::record::ReadError>().is_some();
+                || e.downcast_ref::<sonicd::record::ReadError>().is_some()
+                || matches!(
+                    e.downcast_ref::<PolicyError>(),
+                    Some(PolicyError::Load { .. } | PolicyError::Metadata { .. })
+                )
+                || matches!(
+                    e.downcast_ref::<sonic_models::Error>(),
+                    Some(sonic_models::Error::Model { .. })
+                );
             if bad_input {
                 ExitCode::from(BAD_INPUT)
             } else {

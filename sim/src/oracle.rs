@@ -55,6 +55,12 @@ const TEACHER_ORCA_PREFERENCE_STEPS: f64 = 2.0;
 /// the next.
 const COMMITMENT_STEPS: f64 = 0.5;
 
+/// How far, in maximum speeds, a second choice's first velocity must be from the first choice's
+/// ([`constant_velocity_choices`]): the other way round a person, not a neighbouring candidate.
+const SECOND_CHOICE_CHANGE: f64 = 0.5;
+/// The candidates [`scored`] yields: the preferred velocity for each hold, then [`candidates`].
+const SCORED: usize = HOLDS.len() + 1 + HOLDS.len() * HEADINGS * SPEEDS.len();
+
 /// People the planner plans around (the world's humans, or a robot's tracks).
 pub const MAX_PEOPLE: usize = 64;
 /// Humans' positions and radii at one future step.
@@ -210,17 +216,45 @@ pub fn plan_constant_velocity(
     people: impl Iterator<Item = Body> + Clone,
     preferred: Option<Vector2<f64>>,
 ) -> Vector2<f64> {
+    constant_velocity_choices(ego, people, preferred, 0.0)[0]
+}
+
+/// [`plan_constant_velocity`]'s choice and its second choice: the best plan whose first velocity
+/// is at least `SECOND_CHOICE_CHANGE` maximum speeds away from the first choice's and which scores
+/// at most `margin_steps` arrival steps worse (the first choice again when no plan does). Where
+/// two ways round a person score alike, a student may take either (the trainer's imitation loss
+/// counts the nearer one), instead of being pulled to their average, the straight line between.
+pub fn constant_velocity_choices(
+    ego: &Ego,
+    people: impl Iterator<Item = Body> + Clone,
+    preferred: Option<Vector2<f64>>,
+    margin_steps: f64,
+) -> [Vector2<f64>; 2] {
     let crowd = constant_velocity_future(people, ego.dt_s);
-    scored(
+    let ranked: heapless::Vec<(f64, Plan), SCORED> = scored(
         ego,
         &crowd,
         preferred.map(|v| (v, TEACHER_ORCA_PREFERENCE_STEPS)),
         COMMITMENT_STEPS,
     )
-    .min_by(|a, b| a.0.total_cmp(&b.0))
-    .map_or_else(Vector2::zeros, |(_, plan)| {
-        plan_velocity(plan, 0, ego.robot.pos, ego)
-    })
+    .collect();
+    let first_velocity = |plan: Plan| plan_velocity(plan, 0, ego.robot.pos, ego);
+    let Some((score, plan)) = lowest(ranked.iter()) else {
+        return [Vector2::zeros(); 2];
+    };
+    let first = first_velocity(plan);
+    let far = SECOND_CHOICE_CHANGE * ego.robot.v_pref_mps;
+    let second =
+        lowest(ranked.iter().filter(|&&(s, p)| {
+            s <= score + margin_steps && (first_velocity(p) - first).norm() >= far
+        }))
+        .map_or(first, |(_, p)| first_velocity(p));
+    [first, second]
+}
+
+/// The plan of lowest score (the first of equals).
+fn lowest<'a>(plans: impl Iterator<Item = &'a (f64, Plan)>) -> Option<(f64, Plan)> {
+    plans.copied().min_by(|a, b| a.0.total_cmp(&b.0))
 }
 
 /// Every candidate plan with its score against `crowd`, in a fixed order: the preferred velocity
@@ -310,6 +344,26 @@ fn score(plan: Plan, ego: &Ego, crowd: &impl Index<usize, Output = Crowd>) -> f6
 }
 
 impl RobotPolicy for OracleRobot {
+    /// The constant-velocity teacher's [`constant_velocity_choices`]; the privileged planners'
+    /// only choice, twice.
+    fn choices(&mut self, world: &World, margin_steps: f64) -> [Vector2<f64>; 2] {
+        if self.foresight != Foresight::ConstantVelocity {
+            return [self.act(world); 2];
+        }
+        let preferred = (self.orca_preference_steps > 0.0).then(|| self.orca.act(world));
+        // Every person as wide as the widest: a student does not observe radii.
+        let radius_m = world.config().humans.radius_max_m;
+        let visible = world
+            .humans()
+            .iter()
+            .filter(|h| h.visible)
+            .map(move |h| Body {
+                radius_m,
+                ..h.body()
+            });
+        constant_velocity_choices(&Ego::of(world), visible, preferred, margin_steps)
+    }
+
     fn name(&self) -> String {
         match (self.foresight, self.orca_preference_steps > 0.0) {
             (Foresight::True, false) => "oracle",
@@ -324,22 +378,12 @@ impl RobotPolicy for OracleRobot {
     }
 
     fn act(&mut self, world: &World) -> Vector2<f64> {
+        if self.foresight == Foresight::ConstantVelocity {
+            return self.choices(world, 0.0)[0];
+        }
         let ego = Ego::of(world);
         let preferred = (self.orca_preference_steps > 0.0)
             .then(|| (self.orca.act(world), self.orca_preference_steps));
-        if self.foresight == Foresight::ConstantVelocity {
-            // Every person as wide as the widest: a student does not observe radii.
-            let radius_m = world.config().humans.radius_max_m;
-            let visible = world
-                .humans()
-                .iter()
-                .filter(|h| h.visible)
-                .map(move |h| Body {
-                    radius_m,
-                    ..h.body()
-                });
-            return plan_constant_velocity(&ego, visible, preferred.map(|(v, _)| v));
-        }
         self.crowd_future(world);
         let Some((_, _, crowd)) = &self.cache else {
             return Vector2::zeros();
@@ -456,29 +500,48 @@ mod tests {
         }
     }
 
-    #[test]
-    fn the_constant_velocity_planner_keeps_to_the_side_it_is_already_taking() {
-        // A person standing on the robot's straight line to its goal: passing on the left and on
-        // the right are mirror images and score the same but for the change of velocity.
+    /// A person standing on the robot's straight line to its goal, the robot drifting to `side`:
+    /// passing on the left and on the right are mirror images and score the same but for the
+    /// change of velocity.
+    fn mirror_encounter(side: f64) -> (Ego, Body) {
         let person = Body {
             pos: Vector2::new(0.0, -2.5),
             vel: Vector2::zeros(),
             radius_m: 0.4,
         };
+        let ego = Ego {
+            robot: Robot {
+                pos: Vector2::new(0.0, -4.0),
+                vel: Vector2::new(0.1 * side, 0.5),
+                goal: Vector2::new(0.0, 4.0),
+                radius_m: 0.3,
+                v_pref_mps: 1.0,
+            },
+            dt_s: 0.25,
+        };
+        (ego, person)
+    }
+
+    #[test]
+    fn the_constant_velocity_planner_keeps_to_the_side_it_is_already_taking() {
         for side in [-1.0, 1.0] {
-            let ego = Ego {
-                robot: Robot {
-                    pos: Vector2::new(0.0, -4.0),
-                    vel: Vector2::new(0.1 * side, 0.5),
-                    goal: Vector2::new(0.0, 4.0),
-                    radius_m: 0.3,
-                    v_pref_mps: 1.0,
-                },
-                dt_s: 0.25,
-            };
+            let (ego, person) = mirror_encounter(side);
             let v = plan_constant_velocity(&ego, std::iter::once(person), None);
             assert_eq!(v.x.signum(), side, "moving to side {side}, planned {v:?}");
         }
+    }
+
+    #[test]
+    fn the_second_choice_passes_a_person_on_the_other_side() {
+        // Within a margin the other way round is the second choice; without one there is none
+        // (the first choice twice).
+        let (ego, person) = mirror_encounter(1.0);
+        let choices =
+            |margin| constant_velocity_choices(&ego, std::iter::once(person), None, margin);
+        let [first, second] = choices(1.0);
+        assert!(first.x > 0.0 && second.x < 0.0, "{first:?} then {second:?}");
+        let [first, second] = choices(0.0);
+        assert_eq!(first, second);
     }
 
     #[test]

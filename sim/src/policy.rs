@@ -16,6 +16,13 @@ pub trait RobotPolicy: Send {
     fn reset(&mut self);
     /// The velocity to apply in the next step.
     fn act(&mut self, world: &World) -> Vector2<f64>;
+    /// A teacher's label for a student: its choice and a second choice at most `margin_steps`
+    /// arrival steps worse (`oracle::constant_velocity_choices`); a policy without one gives its
+    /// choice twice.
+    fn choices(&mut self, world: &World, margin_steps: f64) -> [Vector2<f64>; 2] {
+        let _ = margin_steps;
+        [self.act(world); 2]
+    }
 }
 
 /// The reference baselines' view of the crowd (sonic-reference A.11, crowd_sim_pred.py): every

@@ -86,6 +86,23 @@ pub struct GroundTruthPerception {
     cost_out: CostOutput,
 }
 
+/// `world`'s humans as tracks, as the ground-truth perception sees them: each with its person id
+/// (new on respawn), measured and reported while within sensor range.
+pub fn true_tracks(world: &World, out: &mut TrackSet) {
+    out.stamp_s = world.time_s();
+    out.tracks.clear();
+    for h in world.humans() {
+        let _ = out.tracks.push(Track {
+            id: u64::from(h.person_id),
+            pos: h.pos,
+            vel: h.vel,
+            radius_m: h.radius_m,
+            observed: h.visible,
+            reported: h.visible,
+        });
+    }
+}
+
 impl GroundTruthPerception {
     /// Builds the stages; the first invalid field is reported.
     pub fn new(config: &PerceptionConfig) -> Result<Self, EnvError> {
@@ -123,18 +140,7 @@ impl GroundTruthPerception {
     /// learned predictor can fail; the observation and cost must then not be used.
     pub fn perceive(&mut self, world: &World) -> Result<(), sonic_models::Error> {
         let r = world.robot();
-        self.tracks.stamp_s = world.time_s();
-        self.tracks.tracks.clear();
-        for h in world.humans() {
-            let _ = self.tracks.tracks.push(Track {
-                id: u64::from(h.person_id),
-                pos: h.pos,
-                vel: h.vel,
-                radius_m: h.radius_m,
-                observed: h.visible,
-                reported: h.visible,
-            });
-        }
+        true_tracks(world, &mut self.tracks);
         self.predictor.step(&self.tracks, &mut self.predictions)?;
         self.dtaci.step(&self.predictions, &mut self.radii);
         let input = ObservationInput {

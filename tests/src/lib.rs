@@ -33,6 +33,7 @@ use sonic_models::predict::{
 };
 use sonic_models::track::{Track, TrackSet};
 use sonic_sim::lidar::{LaserPose, Lidar, LidarConfig, PersonShape, leg_circles};
+use sonic_sim::sonic_env::true_tracks;
 use sonic_sim::world::{MAX_HUMANS, Scenario, World, WorldConfig};
 
 /// What to run.
@@ -226,19 +227,7 @@ pub fn run_episode(h: &Harness, seed: u64) -> anyhow::Result<Vec<StepLog>> {
         };
         chain.step(&input, &mut out)?;
 
-        gt_tracks.stamp_s = world.time_s();
-        gt_tracks.tracks.clear();
-        for hm in world.humans() {
-            let track = Track {
-                id: u64::from(hm.person_id),
-                pos: hm.pos,
-                vel: hm.vel,
-                radius_m: hm.radius_m,
-                observed: hm.visible,
-                reported: hm.visible,
-            };
-            let _ = gt_tracks.tracks.push(track);
-        }
+        true_tracks(&world, &mut gt_tracks);
         predictor.step(&gt_tracks, &mut gt_preds)?;
         dtaci.step(&gt_preds, &mut gt_radii);
         builder.step(

@@ -231,6 +231,10 @@ pub struct ImitationConfig {
     pub near_weight: f64,
     /// Surface distance below which a person raises the weight.
     pub near_m: f64,
+    /// Arrival steps within which the expert's second choice, another way round a person, is a
+    /// label too (`sonic_sim::oracle::constant_velocity_choices`; 0: the first choice only). A
+    /// state's imitation term is the distance to the nearer of the two.
+    pub second_choice_steps: f64,
 }
 
 impl Default for ImitationConfig {
@@ -241,6 +245,7 @@ impl Default for ImitationConfig {
             decay_steps: 0,
             near_weight: 0.0,
             near_m: 1.0,
+            second_choice_steps: 0.0,
         }
     }
 }
@@ -328,6 +333,7 @@ impl Default for TrainConfig {
                 decay_steps: 1_000_000_000,
                 near_weight: 4.0,
                 near_m: 1.0,
+                second_choice_steps: 1.0,
             },
             checkpoint_every: 20,
             env,
@@ -421,6 +427,12 @@ impl TrainConfig {
                 1e6,
             ),
             ("imitation.near_m", self.imitation.near_m, 1e-3, 100.0),
+            (
+                "imitation.second_choice_steps",
+                self.imitation.second_choice_steps,
+                0.0,
+                100.0,
+            ),
         ] {
             if !(v.is_finite() && v >= lo && v <= hi) {
                 return Err(bad(field, v, format!("a finite number in [{lo}, {hi}]")));

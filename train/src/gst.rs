@@ -13,8 +13,9 @@
 //!   adds a correction to the constant-velocity extrapolation of the last velocity. It sees only
 //!   differences of positions, so it does not learn the arena's coordinates.
 //! * Loss: the average displacement error (ADE, m) over the people with a learned prediction,
-//!   each scene rotated by a random angle.
+//!   each scene rotated by a random angle and its speeds scaled by a random factor.
 
+use std::f64::consts::FRAC_PI_2;
 use std::io::{BufReader, BufWriter, Read, Write};
 use std::path::Path;
 
@@ -28,12 +29,18 @@ use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
+use sonic_models::Scan;
+use sonic_models::frames::Pose2;
 use sonic_models::gst::{
     FEATURES, FEATURES_VERSION, Histories, Inputs, MODEL_KIND, OUTPUTS, PAIR_FEATURES, ROWS,
 };
+use sonic_models::observation::RobotState;
+use sonic_models::pipeline::{Perception, PerceptionConfig, PerceptionInput, PerceptionOutput};
 use sonic_models::predict::PRED_STEPS;
-use sonic_models::track::{Track, TrackSet};
-use sonic_sim::world::{World, WorldConfig};
+use sonic_models::track::TrackSet;
+use sonic_sim::lidar::{LaserPose, Lidar, LidarConfig, PersonShape};
+use sonic_sim::sonic_env::true_tracks;
+use sonic_sim::world::{MAX_HUMANS, World, WorldConfig};
 use tract_onnx::pb;
 
 use crate::export::{ExportError, Graph, attr_int, model_proto};
@@ -54,6 +61,9 @@ const ADE_EPS: f32 = 1e-6;
 const EPISODE_STEPS: usize = 196;
 /// Speed of the data set's robot towards its goal.
 const ROBOT_SPEED_MPS: f64 = 0.6;
+/// Largest distance from a track to the person whose future is its target (perception-report's
+/// matching gate).
+const MATCH_M: f64 = 0.5;
 
 /// One training example: a step's visible people, padded to [`ROWS`].
 #[derive(Clone, Debug, PartialEq)]
@@ -98,26 +108,117 @@ impl Split {
     }
 }
 
-/// The scenes of one episode of `world` from `seed` (see the module documentation).
-pub fn episode_scenes(world: &mut World, seed: u64, dt_s: f64) -> Vec<Scene> {
-    world.reset(seed);
-    let mut frames: Vec<TrackSet> = Vec::with_capacity(EPISODE_STEPS);
-    for _ in 0..EPISODE_STEPS {
-        let mut t = TrackSet {
-            stamp_s: world.time_s(),
-            ..Default::default()
-        };
-        for h in world.humans() {
-            let _ = t.tracks.push(Track {
-                id: u64::from(h.person_id),
-                pos: h.pos,
-                vel: h.vel,
-                radius_m: h.radius_m,
-                observed: h.visible,
-                reported: h.visible,
-            });
+/// Where a data set's histories come from.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum Source {
+    /// The simulator's true states of the visible humans.
+    Truth,
+    /// The tracks of the simulated LiDAR's scans, through the daemon's detector and tracker
+    /// ([`Sensing`]): the histories `sonicd` keeps.
+    Tracks,
+    /// Both, each episode once from each.
+    Both,
+}
+
+impl Source {
+    fn tracks(self) -> &'static [bool] {
+        match self {
+            Self::Truth => &[false],
+            Self::Tracks => &[true],
+            Self::Both => &[false, true],
         }
-        frames.push(t);
+    }
+}
+
+/// The simulated RPLIDAR and the daemon's perception chain (default configs, as `sonicd --sim`),
+/// whose tracks stand in for the true states.
+pub struct Sensing {
+    lidar: Lidar,
+    chain: Perception,
+    shapes: heapless::Vec<PersonShape, MAX_HUMANS>,
+    scan: Box<Scan>,
+    out: Box<PerceptionOutput>,
+    rng: ChaCha8Rng,
+}
+
+impl Sensing {
+    /// The default LiDAR and chain.
+    pub fn new() -> Result<Self, GstError> {
+        Ok(Self {
+            lidar: Lidar::new(&LidarConfig::default()).map_err(chain_err)?,
+            chain: Perception::new(&PerceptionConfig::default()).map_err(chain_err)?,
+            shapes: heapless::Vec::new(),
+            scan: Box::default(),
+            out: Box::default(),
+            rng: ChaCha8Rng::seed_from_u64(0),
+        })
+    }
+
+    fn reset(&mut self, seed: u64) {
+        self.chain.reset(seed);
+        self.rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_1da2);
+    }
+
+    /// Scans `world`, tracks, and returns the live tracks.
+    fn tracks(&mut self, world: &World) -> Result<&TrackSet, GstError> {
+        let robot = world.robot();
+        // The laser's x axis points along the world's y axis, as in sonicd --sim.
+        let pose = LaserPose {
+            pos: robot.pos,
+            yaw_rad: FRAC_PI_2,
+        };
+        world.person_shapes(&mut self.shapes);
+        let (shapes, stamp) = (&self.shapes, world.time_s());
+        self.lidar
+            .scan(&pose, shapes, &mut self.rng, stamp, &mut self.scan);
+        let input = PerceptionInput {
+            scan: &self.scan,
+            laser_pose: Pose2 {
+                pos: pose.pos,
+                yaw_rad: pose.yaw_rad,
+            },
+            robot: RobotState {
+                pos: robot.pos,
+                vel: robot.vel,
+                goal: robot.goal,
+            },
+        };
+        self.chain.step(&input, &mut self.out).map_err(chain_err)?;
+        Ok(&self.out.tracks)
+    }
+}
+
+fn chain_err(e: impl std::fmt::Display) -> GstError {
+    GstError {
+        path: "the simulated LiDAR's perception chain".into(),
+        message: e.to_string(),
+    }
+}
+
+/// The scenes of one episode of `world` from `seed` (see the module documentation), the
+/// histories from `sensing`'s tracks when given, else from the true states. A history's target is
+/// the true future of the visible person nearest its current position (itself, for true states),
+/// relative to that position; a track with no person within `MATCH_M` is not scored.
+pub fn episode_scenes(
+    world: &mut World,
+    seed: u64,
+    dt_s: f64,
+    mut sensing: Option<&mut Sensing>,
+) -> Result<Vec<Scene>, GstError> {
+    world.reset(seed);
+    if let Some(s) = sensing.as_mut() {
+        s.reset(seed);
+    }
+    let mut truth: Vec<TrackSet> = Vec::with_capacity(EPISODE_STEPS);
+    let mut seen: Vec<TrackSet> = Vec::with_capacity(EPISODE_STEPS);
+    for _ in 0..EPISODE_STEPS {
+        let mut now = TrackSet::default();
+        true_tracks(world, &mut now);
+        truth.push(now);
+        match sensing.as_mut() {
+            Some(s) => seen.push(s.tracks(world)?.clone()),
+            None => seen.push(truth[truth.len() - 1].clone()),
+        }
         let r = world.robot();
         let to_goal = r.goal - r.pos;
         let action = if to_goal.norm() > ROBOT_SPEED_MPS * dt_s {
@@ -129,9 +230,9 @@ pub fn episode_scenes(world: &mut World, seed: u64, dt_s: f64) -> Vec<Scene> {
     }
     let mut histories = Histories::default();
     let mut scenes = Vec::new();
-    for t in 0..frames.len() {
-        histories.update(&frames[t]);
-        if t + PRED_STEPS >= frames.len() {
+    for t in 0..seen.len() {
+        histories.update(&seen[t]);
+        if t + PRED_STEPS >= seen.len() {
             continue;
         }
         let rows = histories.rows();
@@ -142,12 +243,24 @@ pub fn episode_scenes(world: &mut World, seed: u64, dt_s: f64) -> Vec<Scene> {
         };
         scene.inputs.fill(rows);
         for (i, h) in rows.iter().take(ROWS).enumerate() {
-            let future: Option<Vec<Vector2<f64>>> = (1..=PRED_STEPS)
-                .map(|k| {
-                    let f = &frames[t + k];
-                    f.tracks.iter().find(|p| p.id == h.id).map(|p| p.pos)
-                })
-                .collect();
+            let person = truth[t]
+                .tracks
+                .iter()
+                .filter(|p| p.reported)
+                .map(|p| (p.id, (p.pos - h.pos).norm()))
+                .filter(|&(_, d)| d < MATCH_M)
+                .min_by(|a, b| a.1.total_cmp(&b.1));
+            let future: Option<Vec<Vector2<f64>>> = person.and_then(|(id, _)| {
+                (1..=PRED_STEPS)
+                    .map(|k| {
+                        truth[t + k]
+                            .tracks
+                            .iter()
+                            .find(|p| p.id == id)
+                            .map(|p| p.pos)
+                    })
+                    .collect()
+            });
             if let Some(future) = future.filter(|_| h.valid()) {
                 scene.scored[i] = 1.0;
                 for (k, p) in future.iter().enumerate() {
@@ -161,7 +274,7 @@ pub fn episode_scenes(world: &mut World, seed: u64, dt_s: f64) -> Vec<Scene> {
             scenes.push(scene);
         }
     }
-    scenes
+    Ok(scenes)
 }
 
 /// Failure of a data, checkpoint or model file.
@@ -269,9 +382,11 @@ pub fn read_scenes(path: &Path) -> Result<Vec<Scene>, GstError> {
 pub fn write_data_set(
     world: &WorldConfig,
     episodes: [u64; 3],
+    source: Source,
     dir: &Path,
 ) -> Result<[usize; 3], GstError> {
     std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
+    let mut sensing = Sensing::new()?;
     let mut counts = [0; 3];
     for (c, (split, n)) in counts.iter_mut().zip(
         [Split::Train, Split::Validation, Split::Test]
@@ -279,9 +394,13 @@ pub fn write_data_set(
             .zip(episodes),
     ) {
         let mut w = World::new(world).map_err(|e| file_err(dir, e))?;
-        let scenes: Vec<Scene> = (0..n)
-            .flat_map(|k| episode_scenes(&mut w, split.seed(k), world.dt_s))
-            .collect();
+        let mut scenes: Vec<Scene> = Vec::new();
+        for k in 0..n {
+            for &tracks in source.tracks() {
+                let sensing = if tracks { Some(&mut sensing) } else { None };
+                scenes.extend(episode_scenes(&mut w, split.seed(k), world.dt_s, sensing)?);
+            }
+        }
         write_scenes(&scenes, &dir.join(split.file()))?;
         *c = scenes.len();
     }
@@ -495,20 +614,22 @@ fn targets(scenes: &[&Scene], dev: &Device) -> (Tensor<3>, Tensor<2>) {
     )
 }
 
-/// `scene` rotated by `angle` about the origin (velocities, positions and targets alike).
-pub fn rotated(scene: &Scene, angle: f64) -> Scene {
+/// `scene` rotated by `angle` about the origin (velocities, positions and targets alike), its
+/// velocities and futures scaled by `speed`: the same people walking faster or slower.
+pub fn augmented(scene: &Scene, angle: f64, speed: f64) -> Scene {
     let (s, c) = (angle.sin() as f32, angle.cos() as f32);
-    let rot = |v: &mut [f32]| {
+    let transform = |v: &mut [f32], k: f32| {
         for p in v.chunks_exact_mut(2) {
             let (x, y) = (p[0], p[1]);
-            p[0] = c * x - s * y;
-            p[1] = s * x + c * y;
+            p[0] = k * (c * x - s * y);
+            p[1] = k * (s * x + c * y);
         }
     };
+    let k = speed as f32;
     let mut out = scene.clone();
-    out.inputs.hist.iter_mut().for_each(|h| rot(h));
-    out.inputs.pos.iter_mut().for_each(|p| rot(p));
-    out.target.iter_mut().for_each(|t| rot(t));
+    out.inputs.hist.iter_mut().for_each(|h| transform(h, k));
+    out.inputs.pos.iter_mut().for_each(|p| transform(p, 1.0));
+    out.target.iter_mut().for_each(|t| transform(t, k));
     out
 }
 
@@ -541,7 +662,7 @@ pub fn evaluate(net: &GstNet, scenes: &[Scene], dt_s: f64, dev: &Device) -> ([f6
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct GstTrainConfig {
-    /// Seed of the initial weights, the shuffles and the rotations.
+    /// Seed of the initial weights, the shuffles and the augmentations.
     pub seed: u64,
     /// Passes over the training split.
     pub epochs: u64,
@@ -555,6 +676,9 @@ pub struct GstTrainConfig {
     pub max_grad_norm: f64,
     /// Frame period (the world's dt).
     pub dt_s: f64,
+    /// Range of the random factor on each training scene's velocities and futures ([1, 1]: none).
+    /// Faster people than the data set's at most 1.5 m/s (the rushing scenario's 2 m/s).
+    pub speed_scale: [f64; 2],
 }
 
 impl Default for GstTrainConfig {
@@ -567,6 +691,7 @@ impl Default for GstTrainConfig {
             lr_final: 1e-4,
             max_grad_norm: 1.0,
             dt_s: 0.25,
+            speed_scale: [0.75, 1.5],
         }
     }
 }
@@ -600,6 +725,13 @@ pub fn train(
     out: &Path,
     mut progress: impl FnMut(u64, u64, f64),
 ) -> Result<GstCheckpoint, GstError> {
+    let [lo, hi] = config.speed_scale;
+    if !(lo > 0.0 && lo <= hi && hi <= 10.0) {
+        return Err(GstError {
+            path: "the predictor's training config".into(),
+            message: format!("speed_scale [{lo}, {hi}]: need 0 < low <= high <= 10"),
+        });
+    }
     std::fs::create_dir_all(out).map_err(|e| file_err(out, e))?;
     let ck_path = out.join("checkpoint.json");
     let train_set = read_scenes(&data.join(Split::Train.file()))?;
@@ -648,7 +780,16 @@ pub fn train(
             ck.adam.lr = config.lr + (config.lr_final - config.lr) * frac;
             let scenes: Vec<Scene> = chunk
                 .iter()
-                .map(|&j| rotated(&train_set[j], rng.random::<f64>() * std::f64::consts::TAU))
+                .map(|&j| {
+                    let angle = rng.random::<f64>() * std::f64::consts::TAU;
+                    let [lo, hi] = config.speed_scale;
+                    let speed = if hi > lo {
+                        rng.random_range(lo..hi)
+                    } else {
+                        lo
+                    };
+                    augmented(&train_set[j], angle, speed)
+                })
                 .collect();
             let refs: Vec<&Scene> = scenes.iter().collect();
             let inputs: Vec<&Inputs> = refs.iter().map(|s| &s.inputs).collect();
@@ -814,12 +955,48 @@ mod tests {
     use super::*;
     use sonic_models::gst::GstPredictor;
     use sonic_models::predict::Predictor;
+    use sonic_models::track::Track;
 
     fn scenes(n: usize) -> Vec<Scene> {
         let mut w = World::new(&WorldConfig::default()).unwrap();
-        let mut out = episode_scenes(&mut w, Split::Test.seed(0), 0.25);
+        let mut out = episode_scenes(&mut w, Split::Test.seed(0), 0.25, None).unwrap();
         out.truncate(n);
         out
+    }
+
+    #[test]
+    fn tracked_histories_are_scored_against_the_nearest_persons_true_future() {
+        let mut w = World::new(&WorldConfig::default()).unwrap();
+        let mut sensing = Sensing::new().unwrap();
+        let seed = Split::Test.seed(0);
+        let tracked = episode_scenes(&mut w, seed, 0.25, Some(&mut sensing)).unwrap();
+        let truth = episode_scenes(&mut w, seed, 0.25, None).unwrap();
+        let rows = |scenes: &[Scene]| -> usize {
+            let n = scenes
+                .iter()
+                .flat_map(|s| s.scored)
+                .filter(|&s| s > 0.0)
+                .count();
+            assert!(n > 0);
+            n
+        };
+        // The tracker misses people the truth has; its histories start later.
+        assert!(rows(&tracked) < rows(&truth));
+        for s in &tracked {
+            for (i, t) in s
+                .target
+                .iter()
+                .enumerate()
+                .filter(|&(i, _)| s.scored[i] > 0.0)
+            {
+                // A person walks at most 0.5 m a step; the track is within MATCH_M of it.
+                let first = Vector2::new(t[0], t[1]).norm();
+                assert!(
+                    first < 0.5 + MATCH_M as f32,
+                    "row {i}: first step {first} m"
+                );
+            }
+        }
     }
 
     /// A network whose every weight is drawn at random (no near-zero last layer).
@@ -915,10 +1092,16 @@ mod tests {
                 .to_string()
                 .contains("x.bin")
         );
-        let r = rotated(&s[3], 1.1);
         let norm = |v: &[f32]| v[0].hypot(v[1]);
+        let r = augmented(&s[3], 1.1, 1.0);
         assert!((norm(&r.target[0][8..]) - norm(&s[3].target[0][8..])).abs() < 1e-5);
         assert!((norm(&r.target[0][8..]) - norm(&s[3].target[0][..2])).abs() > 0.0);
+        let fast = augmented(&s[3], 1.1, 1.5);
+        assert!((norm(&fast.target[0][8..]) - 1.5 * norm(&r.target[0][8..])).abs() < 1e-5);
+        assert!(
+            (norm(&fast.inputs.hist[0][8..]) - 1.5 * norm(&r.inputs.hist[0][8..])).abs() < 1e-5
+        );
+        assert_eq!(norm(&fast.inputs.pos[0]), norm(&r.inputs.pos[0]));
     }
 
     #[test]

@@ -53,8 +53,9 @@ pub struct MiniBatch {
     pub returns: Vec<f32>,
     /// Cost returns.
     pub cost_returns: Vec<f32>,
-    /// The expert's velocity at each state.
-    pub expert: Vec<[f32; 2]>,
+    /// The expert's first and second choices at each state; the imitation term is the squared
+    /// distance to the nearer.
+    pub expert: Vec<[[f32; 2]; 2]>,
     /// The weight of each state's imitation term
     /// ([`crate::config::ImitationConfig::state_weight`]).
     pub expert_weight: Vec<f32>,
@@ -162,7 +163,12 @@ pub fn fast_step(
             };
             dvalue[i] = k.value_coef * dv * inv;
             if k.imitation > 0.0 {
-                let d = [m[0] - mb.expert[i][0], m[1] - mb.expert[i][1]];
+                let [d, d2] = mb.expert[i].map(|e| [m[0] - e[0], m[1] - e[1]]);
+                let d = if d2[0] * d2[0] + d2[1] * d2[1] < d[0] * d[0] + d[1] * d[1] {
+                    d2
+                } else {
+                    d
+                };
                 let w = mb.expert_weight[i];
                 sums[2] += f64::from(w * (d[0] * d[0] + d[1] * d[1]));
                 for c in 0..2 {
@@ -252,9 +258,13 @@ pub fn burn_step(
     let scalar = |t: Tensor<1>| f64::from(t.into_scalar::<f32>());
     let mut imitation = 0.0;
     if k.imitation > 0.0 {
-        let d = heads.mean - pairs(&mb.expert);
-        let l: Tensor<1> =
-            ((d.clone() * d).sum_dim(1).reshape([n]) * col(&mb.expert_weight)).mean();
+        let [first, second] = [0, 1].map(|c| {
+            let label: Vec<[f32; 2]> = mb.expert.iter().map(|e| e[c]).collect();
+            let d = heads.mean.clone() - pairs(&label);
+            (d.clone() * d).sum_dim(1).reshape([n])
+        });
+        let nearer: Tensor<1> = first.min_pair(second);
+        let l = (nearer * col(&mb.expert_weight)).mean();
         imitation = scalar(l.clone());
         loss = loss + l * k.imitation;
     }
@@ -322,7 +332,7 @@ mod tests {
             mb.advantages.push(f(2.0));
             mb.returns.push(f(1.0));
             mb.cost_returns.push(f(1.0));
-            mb.expert.push([f(1.0), f(1.0)]);
+            mb.expert.push([[f(1.0), f(1.0)], [f(1.0), f(1.0)]]);
             mb.expert_weight.push(1.0 + f(1.0).abs());
         }
         mb.h0 = (0..envs * cfg.gru).map(|_| f(0.8)).collect();
@@ -342,6 +352,14 @@ mod tests {
         (ac, cost, ac_p, cost_p)
     }
 
+    const COEFS: LossCoefs = LossCoefs {
+        clip: 0.2,
+        value_coef: 0.5,
+        cost_value_coef: 1.0,
+        action_std: 0.3,
+        imitation: 2.0,
+    };
+
     #[test]
     fn fast_gradients_equal_burn_autodiff() {
         let cfg = small();
@@ -349,13 +367,7 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(11);
         let (ac, cost, ac_p, cost_p) = nets(&cfg, &mut rng, &dev);
         let mb = batch(&cfg, 3, 7, &mut rng);
-        let k = LossCoefs {
-            clip: 0.2,
-            value_coef: 0.5,
-            cost_value_coef: 1.0,
-            action_std: 0.3,
-            imitation: 2.0,
-        };
+        let k = COEFS;
         let fast = fast_step(&ac_p, &cost_p, &cfg, &mb, &k);
         let burn = burn_step(&ac, &cost, &cfg, &mb, &k, &dev);
         let close = |a: f64, b: f64| (a - b).abs() <= 1e-4 * (1.0 + b.abs());
@@ -384,6 +396,34 @@ mod tests {
                     );
                 }
             }
+        }
+    }
+
+    #[test]
+    fn the_imitation_term_counts_the_nearer_of_the_experts_two_choices() {
+        let cfg = small();
+        let dev = Device::flex().autodiff();
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let (ac, cost, ac_p, cost_p) = nets(&cfg, &mut rng, &dev);
+        let k = COEFS;
+        let mut mb = batch(&cfg, 2, 5, &mut rng);
+        // Labels within 0.1 of the policy's output (|mean| < 1 here) against ones 10 away.
+        let near = |i: usize| [0.05 * (i % 3) as f32, -0.05];
+        let far = [10.0, 10.0];
+        let mut imitation = |labels: &dyn Fn(usize) -> [[f32; 2]; 2]| {
+            mb.expert = (0..mb.obs.len()).map(labels).collect();
+            let fast = fast_step(&ac_p, &cost_p, &cfg, &mb, &k);
+            let burn = burn_step(&ac, &cost, &cfg, &mb, &k, &dev);
+            assert!((fast.imitation - burn.imitation).abs() <= 1e-4 * fast.imitation);
+            fast.imitation
+        };
+        let both_near = imitation(&|i| [near(i), near(i)]);
+        assert!(both_near < 2.0, "{both_near}");
+        for labels in [
+            &(|i| [far, near(i)]) as &dyn Fn(usize) -> [[f32; 2]; 2],
+            &|i| [near(i), far],
+        ] {
+            assert!((imitation(labels) - both_near).abs() <= 1e-6 * both_near);
         }
     }
 

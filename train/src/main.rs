@@ -92,6 +92,9 @@ enum Command {
         /// Episodes of the train, validation and test splits.
         #[arg(long, default_value = "800,50,100", value_parser = parse_three)]
         episodes: [u64; 3],
+        /// Where the histories come from: the true states, the simulated LiDAR's tracks, or both.
+        #[arg(long, value_enum, default_value = "truth")]
+        source: gst::Source,
     },
     /// Train (or continue) the learned predictor in OUT on the data set in DATA: checkpoint.json
     /// after every epoch, curves.png, gst.onnx (the best validation epoch) and metrics.json (test
@@ -203,10 +206,14 @@ fn main() -> anyhow::Result<()> {
             schedules,
             learners,
         } => bench(updates, &presets, &schedules, &learners),
-        Command::GstData { out, episodes } => {
+        Command::GstData {
+            out,
+            episodes,
+            source,
+        } => {
             let world = sonic_sim::world::WorldConfig::default();
             let started = Instant::now();
-            let n = gst::write_data_set(&world, episodes, &out)?;
+            let n = gst::write_data_set(&world, episodes, source, &out)?;
             println!(
                 "wrote {}: {} / {} / {} scenes (train / validation / test) in {:.1} s",
                 out.display(),

@@ -255,8 +255,8 @@ struct Rollout {
     rewards: Vec<f64>,
     costs: Vec<f64>,
     dones: Vec<bool>,
-    /// The expert's velocity at each state (zeros without an expert).
-    expert: Vec<[f64; 2]>,
+    /// The expert's first and second choices at each state (zeros without an expert).
+    expert: Vec<[[f64; 2]; 2]>,
     /// The weight of each state's imitation term (1 without an expert).
     expert_weight: Vec<f64>,
     h0: Vec<f32>,
@@ -759,7 +759,10 @@ impl Trainer {
                     advantages: f32s(adv),
                     returns: f32s(ret_r),
                     cost_returns: f32s(ret_c),
-                    expert: pairs(&ro.expert),
+                    expert: idx
+                        .iter()
+                        .map(|&i| ro.expert[i].map(|v| v.map(|x| x as f32)))
+                        .collect(),
                     expert_weight: f32s(&ro.expert_weight),
                 };
                 let mut out = match self.learner {
@@ -1000,7 +1003,7 @@ type RolloutOut = (Rollout, Vec<[f32; OBS_LEN]>, f64, f64);
 
 struct StepResult {
     action: [f64; 2],
-    expert: [f64; 2],
+    expert: [[f64; 2]; 2],
     expert_weight: f64,
     logp: f64,
     reward: f64,
@@ -1040,8 +1043,8 @@ fn nearest_surface_m(world: &World) -> f64 {
 }
 
 /// Samples an action around `mean`, steps the env, and resets it when the episode ends; with
-/// `label`, the expert's velocity at the state before the step and its imitation weight come back
-/// too.
+/// `label`, the expert's two choices at the state before the step and its imitation weight come
+/// back too.
 fn step_slot(
     slot: &mut Slot,
     cfg: &TrainConfig,
@@ -1060,11 +1063,11 @@ fn step_slot(
     let (expert, expert_weight) = match slot.expert.as_mut().filter(|_| label) {
         Some(e) => {
             let world = slot.env.world();
-            let v = e.act(world);
+            let choices = e.choices(world, cfg.imitation.second_choice_steps);
             let weight = cfg.imitation.state_weight(nearest_surface_m(world));
-            ([v.x, v.y], weight)
+            (choices.map(|v| [v.x, v.y]), weight)
         }
-        None => ([0.0; 2], 1.0),
+        None => ([[0.0; 2]; 2], 1.0),
     };
     let out = slot.env.step(Vector2::new(action[0], action[1]))?;
     slot.state.actions.push(action);

@@ -51,6 +51,8 @@ fn imitation_pulls_the_mean_towards_the_expert_then_stops() {
         // States near people weigh more (the weights reach the learner).
         near_weight: 2.0,
         near_m: 1.0,
+        // ORCA has no second choice: its label comes twice.
+        second_choice_steps: 1.0,
     };
     let mut t = Trainer::new(&cfg).unwrap();
     let rows: Vec<_> = (0..12).map(|_| t.update().unwrap()).collect();
