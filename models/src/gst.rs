@@ -230,7 +230,8 @@ impl Clone for GstPredictor {
     }
 }
 
-fn model_err(path: &Path, message: impl std::fmt::Display) -> Error {
+/// A model file's error, naming the file.
+pub(crate) fn model_err(path: &Path, message: impl std::fmt::Display) -> Error {
     Error::Model {
         path: path.display().to_string(),
         message: message.to_string(),
@@ -383,14 +384,7 @@ impl Predictor for GstPredictor {
                 }),
                 None => constant_velocity(t.pos, t.vel, self.dt_s),
             };
-            let _ = out.people.push(PersonPrediction {
-                id: t.id,
-                pos: t.pos,
-                radius_m: t.radius_m,
-                observed: t.observed,
-                reported: t.reported,
-                future,
-            });
+            let _ = out.people.push(PersonPrediction::of(t, future));
         }
         Ok(())
     }

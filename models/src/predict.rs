@@ -12,7 +12,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Error, check_range};
 use crate::gst::GstPredictor;
-use crate::track::{MAX_TRACKS, TrackSet};
+use crate::track::{MAX_TRACKS, Track, TrackSet};
 
 /// Number of predicted steps K (sonic-reference A.1: 5 steps, 0.25 s apart).
 pub const PRED_STEPS: usize = 5;
@@ -32,6 +32,20 @@ pub struct PersonPrediction {
     pub reported: bool,
     /// Predicted positions at t + k dt, k = 1..K.
     pub future: [Vector2<f64>; PRED_STEPS],
+}
+
+impl PersonPrediction {
+    /// `track`'s prediction: its state and `future`.
+    pub fn of(track: &Track, future: [Vector2<f64>; PRED_STEPS]) -> Self {
+        Self {
+            id: track.id,
+            pos: track.pos,
+            radius_m: track.radius_m,
+            observed: track.observed,
+            reported: track.reported,
+            future,
+        }
+    }
 }
 
 /// The predictions of one step, one per live track, in the tracks' order.
@@ -79,10 +93,7 @@ pub fn predictor_id(config: &PredictorConfig) -> Result<String, Error> {
         None => Ok(CONSTANT_VELOCITY_ID.to_owned()),
         Some(path) => std::fs::read(path)
             .map(|bytes| crate::gst::model_id(&bytes))
-            .map_err(|e| Error::Model {
-                path: path.display().to_string(),
-                message: e.to_string(),
-            }),
+            .map_err(|e| crate::gst::model_err(path, e)),
     }
 }
 
@@ -178,14 +189,7 @@ impl Predictor for ConstantVelocity {
         out.people.clear();
         for t in &tracks.tracks {
             let future = constant_velocity(t.pos, t.vel, self.step_dt_s);
-            let _ = out.people.push(PersonPrediction {
-                id: t.id,
-                pos: t.pos,
-                radius_m: t.radius_m,
-                observed: t.observed,
-                reported: t.reported,
-                future,
-            });
+            let _ = out.people.push(PersonPrediction::of(t, future));
         }
         Ok(())
     }
@@ -194,7 +198,6 @@ impl Predictor for ConstantVelocity {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::track::Track;
 
     #[test]
     fn walks_on_at_constant_velocity() {
