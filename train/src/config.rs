@@ -235,12 +235,6 @@ pub struct ImitationConfig {
     /// label too (`sonic_sim::oracle::constant_velocity_choices`; 0: the first choice only). A
     /// state's imitation term is the distance to the nearer of the two.
     pub second_choice_steps: f64,
-    /// Past rollouts whose labelled states are kept for replay (0: none). With DAgger's
-    /// aggregated data set, the imitation term fits more than the last rollout's states.
-    pub replay_rollouts: usize,
-    /// Imitation-only gradient steps per update, each on the whole sequences of one mini-batch
-    /// of envs (`num_envs / minibatches`) of a random kept rollout (the newest included).
-    pub replay_steps: usize,
 }
 
 impl Default for ImitationConfig {
@@ -252,8 +246,6 @@ impl Default for ImitationConfig {
             near_weight: 0.0,
             near_m: 1.0,
             second_choice_steps: 0.0,
-            replay_rollouts: 0,
-            replay_steps: 0,
         }
     }
 }
@@ -342,7 +334,6 @@ impl Default for TrainConfig {
                 near_weight: 4.0,
                 near_m: 1.0,
                 second_choice_steps: 1.0,
-                ..ImitationConfig::default()
             },
             checkpoint_every: 20,
             env,
@@ -451,21 +442,6 @@ impl TrainConfig {
         if !(c.is_finite() && (0.0..=1e6).contains(&c)) {
             return Err(bad("imitation.coef", c, "a finite number in [0, 1e6]"));
         }
-        let im = &self.imitation;
-        if im.replay_rollouts > 1000 {
-            return Err(bad(
-                "imitation.replay_rollouts",
-                im.replay_rollouts,
-                "0..=1000",
-            ));
-        }
-        if im.replay_steps > 1000 || (im.replay_rollouts > 0) != (im.replay_steps > 0) {
-            return Err(bad(
-                "imitation.replay_steps",
-                im.replay_steps,
-                "1..=1000 with replay_rollouts > 0, else 0",
-            ));
-        }
         if self.lagrange.window == 0 {
             return Err(bad("lagrange.window", 0, "at least 1"));
         }
@@ -566,18 +542,6 @@ mod tests {
         assert_eq!(paper.seed, 7);
         let err = base.overlay("[ppo]\nepochz = 3\n").unwrap_err();
         assert!(err.to_string().contains("epochz"), "{err}");
-    }
-
-    #[test]
-    fn replay_needs_both_its_settings() {
-        let mut cfg = TrainConfig::default();
-        cfg.imitation.replay_rollouts = 8;
-        let err = cfg.validate().unwrap_err();
-        assert_eq!(err.field, "imitation.replay_steps");
-        cfg.imitation.replay_steps = 16;
-        assert!(cfg.validate().is_ok());
-        cfg.imitation.replay_rollouts = 0;
-        assert_eq!(cfg.validate().unwrap_err().field, "imitation.replay_steps");
     }
 
     #[test]

@@ -118,24 +118,6 @@ impl Graph {
         name
     }
 
-    /// Adds the nodes and initialisers of `graph`, every tensor and node name passed through
-    /// `rename` (another exported graph inside this one).
-    pub(crate) fn absorb(&mut self, graph: pb::GraphProto, rename: impl Fn(&str) -> String) {
-        let names = |v: Vec<String>| v.iter().map(|n| rename(n)).collect();
-        self.nodes
-            .extend(graph.node.into_iter().map(|n| pb::NodeProto {
-                input: names(n.input),
-                output: names(n.output),
-                name: rename(&n.name),
-                ..n
-            }));
-        self.inits
-            .extend(graph.initializer.into_iter().map(|t| pb::TensorProto {
-                name: rename(&t.name),
-                ..t
-            }));
-    }
-
     pub(crate) fn scalar(&mut self, v: f32) -> String {
         self.float("c", &[], vec![v])
     }

@@ -9,12 +9,10 @@
 //! * [`ppo`]: GAE, the combined advantage, the Lagrange multiplier, Adam, the global-norm clip;
 //! * [`trainer`]: vectorised envs, rollouts, PPO epochs, checkpoints and resume;
 //! * [`export`]: the actor as ONNX with metadata;
-//! * [`ensemble`]: several exported actors as one ONNX file driving with their mean action;
 //! * [`gst`]: the learned trajectory predictor's data set, network, training and export;
 //! * [`plot`]: CSV and PNG curves.
 
 pub mod config;
-pub mod ensemble;
 pub mod export;
 pub mod fastnet;
 pub mod gst;

@@ -71,16 +71,6 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
     },
-    /// Write one ONNX policy that runs the given exported policies side by side and drives with
-    /// the mean of their actions (each keeps its own GRU state).
-    Ensemble {
-        /// The ONNX file to write.
-        #[arg(long)]
-        out: PathBuf,
-        /// The member policies (ONNX files of `sonic-train export`), at least two.
-        #[arg(required = true, num_args = 2..)]
-        members: Vec<PathBuf>,
-    },
     /// Redraw the curves of a checkpoint directory, with the reference's training curve beside
     /// ours.
     Plot {
@@ -197,12 +187,6 @@ fn main() -> anyhow::Result<()> {
                 t.steps_done(),
                 t.updates_done()
             );
-            Ok(())
-        }
-        Command::Ensemble { out, members } => {
-            let paths: Vec<&Path> = members.iter().map(PathBuf::as_path).collect();
-            sonic_train::ensemble::write(&paths, &out)?;
-            println!("wrote {} ({} members)", out.display(), members.len());
             Ok(())
         }
         Command::Plot {
@@ -379,7 +363,7 @@ fn train(trainer: &mut Trainer, out: &Path) -> anyhow::Result<()> {
         if !std::io::stderr().is_terminal() {
             // The bar is hidden without a terminal (nohup, systemd): one line per update instead.
             eprintln!(
-                "update {} steps {} wall {:.0} s | R {:.2} C {:.3} lam {:.3} SR {:.2} CR {:.2} | imitation {:.4} (epochs {:.4} -> {:.4}, replay {:.4}) | {:.0} steps/s",
+                "update {} steps {} wall {:.0} s | R {:.2} C {:.3} lam {:.3} SR {:.2} CR {:.2} | imitation {:.4} (epochs {:.4} -> {:.4}) | {:.0} steps/s",
                 row.update,
                 row.steps,
                 row.wall_s,
@@ -391,7 +375,6 @@ fn train(trainer: &mut Trainer, out: &Path) -> anyhow::Result<()> {
                 row.imitation_loss,
                 row.imitation_fit[0],
                 row.imitation_fit[1],
-                row.replay_imitation,
                 row.steps_per_s
             );
         }

@@ -15,8 +15,8 @@ use std::time::Instant;
 use burn::module::Module;
 use burn::tensor::{Device, Tensor, TensorData};
 use nalgebra::Vector2;
+use rand::SeedableRng;
 use rand::seq::SliceRandom;
-use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, StandardNormal};
 use rayon::prelude::*;
@@ -220,9 +220,6 @@ pub struct CurveRow {
     /// Mean imitation loss of the first and the last PPO epoch of this update (same data).
     #[serde(default)]
     pub imitation_fit: [f64; 2],
-    /// Mean imitation loss of this update's replay steps on past rollouts (0 without replay).
-    #[serde(default)]
-    pub replay_imitation: f64,
 }
 
 /// Checkpoint metadata (the weights are in a binary file beside it).
@@ -247,83 +244,10 @@ struct CheckpointMeta {
 /// Mean [policy, value, cost value, imitation] loss of one PPO epoch.
 type EpochLoss = [f64; 4];
 
-/// The rows of whole sequences `envs` in time-major storage of `e` envs and `steps` steps.
-fn sequence_rows(envs: &[usize], e: usize, steps: usize) -> Vec<usize> {
-    (0..steps)
-        .flat_map(|t| envs.iter().map(move |&env| t * e + env))
-        .collect()
-}
-
-/// The labelled states of one rollout, time-major (index t * E + e): what the imitation term
-/// reads, and what the replay of past rollouts keeps (`[imitation] replay_rollouts`).
-#[derive(Clone, Debug, Default, PartialEq)]
-struct Labelled {
-    obs: Vec<[f32; OBS_LEN]>,
-    masks: Vec<f32>,
-    /// The expert's first and second choices at each state (zeros without an expert).
-    expert: Vec<[[f32; 2]; 2]>,
-    /// The weight of each state's imitation term (1 without an expert).
-    expert_weight: Vec<f32>,
-    /// Every env's GRU state before the first step, `[envs, gru]`.
-    h0: Vec<f32>,
-}
-
-/// f32s per state in `replay.bin`: observation, mask, the two choices, the weight.
-const LABELLED_FLOATS: usize = OBS_LEN + 1 + 4 + 1;
-
-impl Labelled {
-    /// The whole sequences of `envs` (of `e`) as a mini-batch, its PPO fields empty.
-    fn gather(&self, envs: &[usize], e: usize, gru: usize) -> MiniBatch {
-        let steps = self.masks.len() / e;
-        let rows = sequence_rows(envs, e, steps);
-        MiniBatch {
-            obs: rows.iter().map(|&i| self.obs[i]).collect(),
-            h0: envs
-                .iter()
-                .flat_map(|&env| self.h0[env * gru..(env + 1) * gru].iter().copied())
-                .collect(),
-            masks: rows.iter().map(|&i| self.masks[i]).collect(),
-            steps,
-            expert: rows.iter().map(|&i| self.expert[i]).collect(),
-            expert_weight: rows.iter().map(|&i| self.expert_weight[i]).collect(),
-            ..MiniBatch::default()
-        }
-    }
-
-    /// Appends the states, then the GRU states, as little-endian f32s.
-    fn write(&self, bytes: &mut Vec<u8>) {
-        for i in 0..self.masks.len() {
-            let [a, b] = self.expert[i];
-            let tail = [self.masks[i], a[0], a[1], b[0], b[1], self.expert_weight[i]];
-            for v in self.obs[i].iter().chain(&tail) {
-                bytes.extend_from_slice(&v.to_le_bytes());
-            }
-        }
-        self.h0
-            .iter()
-            .for_each(|v| bytes.extend_from_slice(&v.to_le_bytes()));
-    }
-
-    /// Reads one rollout of `rows` states and `h0_len` GRU floats back from `f`.
-    fn read(f: &[f32], rows: usize, h0_len: usize) -> Self {
-        let mut r = Self::default();
-        for s in f[..rows * LABELLED_FLOATS].chunks_exact(LABELLED_FLOATS) {
-            let mut obs = [0.0; OBS_LEN];
-            obs.copy_from_slice(&s[..OBS_LEN]);
-            r.obs.push(obs);
-            let t = &s[OBS_LEN..];
-            r.masks.push(t[0]);
-            r.expert.push([[t[1], t[2]], [t[3], t[4]]]);
-            r.expert_weight.push(t[5]);
-        }
-        r.h0 = f[rows * LABELLED_FLOATS..rows * LABELLED_FLOATS + h0_len].to_vec();
-        r
-    }
-}
-
 /// Rollout storage for one update, time-major (index t * E + e).
 struct Rollout {
-    labelled: Labelled,
+    obs: Vec<[f32; OBS_LEN]>,
+    masks: Vec<f32>,
     actions: Vec<[f64; 2]>,
     logp: Vec<f64>,
     values: Vec<f64>,
@@ -331,6 +255,11 @@ struct Rollout {
     rewards: Vec<f64>,
     costs: Vec<f64>,
     dones: Vec<bool>,
+    /// The expert's first and second choices at each state (zeros without an expert).
+    expert: Vec<[[f64; 2]; 2]>,
+    /// The weight of each state's imitation term (1 without an expert).
+    expert_weight: Vec<f64>,
+    h0: Vec<f32>,
 }
 
 /// The trainer: networks, optimisers, envs and statistics.
@@ -354,15 +283,10 @@ pub struct Trainer {
     started: Instant,
     wall_offset_s: f64,
     learner: Learner,
-    /// The labelled states of the last rollouts, newest last (`[imitation] replay_rollouts`).
-    replay: VecDeque<Labelled>,
 }
 
 /// The checkpoint's metadata file in a run directory (the weights are in `weights.bin`).
 pub const CHECKPOINT_FILE: &str = "checkpoint.toml";
-
-/// The kept rollouts of the imitation replay in a run directory, beside the checkpoint.
-pub const REPLAY_FILE: &str = "replay.bin";
 
 /// Episodes kept for the statistics (the reference logs the last 100 rewards).
 const STATS_WINDOW: usize = 100;
@@ -436,7 +360,6 @@ impl Trainer {
             started: Instant::now(),
             wall_offset_s: 0.0,
             learner: Learner::default(),
-            replay: VecDeque::new(),
         })
     }
 
@@ -579,14 +502,6 @@ impl Trainer {
             .map(|(&r, &c)| ppo::combined_advantage(r, c, lambda))
             .collect();
         let (losses, first_epoch, last_epoch) = self.ppo_epochs(&rollout, &adv, &ret_r, &ret_c)?;
-        let learn_gflop = self.cfg.ppo.epochs as f64
-            * fastnet::learn_flops(
-                &self.cfg.net,
-                &rollout.labelled.obs,
-                self.learner == Learner::Burn,
-            )
-            / 1e9;
-        let replay_imitation = self.replay_steps(rollout.labelled)?;
         let learn_s = t_learn.elapsed().as_secs_f64();
         let learn_cpu_s = fastnet::cpu_seconds(CpuClock::Process) - cpu_learn;
         self.update += 1;
@@ -602,8 +517,9 @@ impl Trainer {
         row.last_epoch = [last_epoch[0], last_epoch[1], last_epoch[2]];
         row.imitation_fit = [first_epoch[3], last_epoch[3]];
         row.learn_cpu_s = learn_cpu_s;
-        row.learn_gflop = learn_gflop;
-        row.replay_imitation = replay_imitation;
+        row.learn_gflop = self.cfg.ppo.epochs as f64
+            * fastnet::learn_flops(&self.cfg.net, &rollout.obs, self.learner == Learner::Burn)
+            / 1e9;
         self.curves.push(row.clone());
         Ok(row)
     }
@@ -647,7 +563,6 @@ impl Trainer {
             first_epoch: [0.0; 3],
             last_epoch: [0.0; 3],
             imitation_fit: [0.0; 2],
-            replay_imitation: 0.0,
         }
     }
 
@@ -712,17 +627,8 @@ impl Trainer {
         let g = self.cfg.net.gru;
         let std = self.cfg.ppo.action_std;
         let mut ro = Rollout {
-            labelled: Labelled {
-                obs: Vec::with_capacity(e * t_len),
-                masks: Vec::with_capacity(e * t_len),
-                expert: Vec::with_capacity(e * t_len),
-                expert_weight: Vec::with_capacity(e * t_len),
-                h0: self
-                    .slots
-                    .iter()
-                    .flat_map(|s| s.state.hidden.iter().copied())
-                    .collect(),
-            },
+            obs: Vec::with_capacity(e * t_len),
+            masks: Vec::with_capacity(e * t_len),
             actions: Vec::with_capacity(e * t_len),
             logp: Vec::with_capacity(e * t_len),
             values: Vec::with_capacity(e * t_len),
@@ -730,6 +636,13 @@ impl Trainer {
             rewards: Vec::with_capacity(e * t_len),
             costs: Vec::with_capacity(e * t_len),
             dones: Vec::with_capacity(e * t_len),
+            expert: Vec::with_capacity(e * t_len),
+            expert_weight: Vec::with_capacity(e * t_len),
+            h0: self
+                .slots
+                .iter()
+                .flat_map(|s| s.state.hidden.iter().copied())
+                .collect(),
         };
         let (mut sim_s, mut act_s) = (0.0, 0.0);
         let cfg = self.cfg.clone();
@@ -763,11 +676,8 @@ impl Trainer {
                 .collect::<Result<_, _>>()?;
             sim_s += t1.elapsed().as_secs_f64();
             for (i, r) in results.into_iter().enumerate() {
-                let l = &mut ro.labelled;
-                l.obs.push(obs[i]);
-                l.masks.push(masks[i]);
-                l.expert.push(r.expert.map(|v| v.map(|x| x as f32)));
-                l.expert_weight.push(r.expert_weight as f32);
+                ro.obs.push(obs[i]);
+                ro.masks.push(masks[i]);
                 ro.actions.push(r.action);
                 ro.logp.push(r.logp);
                 ro.values.push(values[i]);
@@ -775,6 +685,8 @@ impl Trainer {
                 ro.rewards.push(r.reward);
                 ro.costs.push(r.cost);
                 ro.dones.push(r.finished.is_some());
+                ro.expert.push(r.expert);
+                ro.expert_weight.push(r.expert_weight);
                 if let Some(stat) = r.finished {
                     self.episodes.push_back(stat);
                     self.episodes_total += 1;
@@ -809,7 +721,13 @@ impl Trainer {
         let per = e / p.minibatches;
         let g = net_cfg.gru;
         let mut sums = [0.0f64; 6];
-        let coefs = self.loss_coefs();
+        let coefs = LossCoefs {
+            clip: p.clip as f32,
+            value_coef: p.value_coef as f32,
+            cost_value_coef: p.cost_value_coef as f32,
+            action_std: p.action_std as f32,
+            imitation: self.cfg.imitation.weight(self.steps) as f32,
+        };
         self.ac_adam.lr = p.lr_at(self.steps, self.cfg.total_steps);
         let mut count = 0.0f64;
         let mut order: Vec<usize> = (0..e).collect();
@@ -818,21 +736,71 @@ impl Trainer {
             let mut epoch = [0.0f64; 4];
             order.shuffle(&mut self.rng);
             for mb in order.chunks(per) {
-                let idx = sequence_rows(mb, e, t_len);
+                let idx: Vec<usize> = (0..t_len)
+                    .flat_map(|t| mb.iter().map(move |&env| t * e + env))
+                    .collect();
                 let f32s = |v: &[f64]| idx.iter().map(|&i| v[i] as f32).collect::<Vec<_>>();
+                let pairs = |v: &[[f64; 2]]| {
+                    idx.iter()
+                        .map(|&i| [v[i][0] as f32, v[i][1] as f32])
+                        .collect::<Vec<_>>()
+                };
                 let batch = MiniBatch {
-                    actions: idx
+                    obs: idx.iter().map(|&i| ro.obs[i]).collect(),
+                    h0: mb
                         .iter()
-                        .map(|&i| ro.actions[i].map(|x| x as f32))
+                        .flat_map(|&env| ro.h0[env * g..(env + 1) * g].iter().copied())
                         .collect(),
+                    masks: idx.iter().map(|&i| ro.masks[i]).collect(),
+                    steps: t_len,
+                    actions: pairs(&ro.actions),
                     old_logp: f32s(&ro.logp),
                     old_values: f32s(&ro.values),
                     advantages: f32s(adv),
                     returns: f32s(ret_r),
                     cost_returns: f32s(ret_c),
-                    ..ro.labelled.gather(mb, e, g)
+                    expert: idx
+                        .iter()
+                        .map(|&i| ro.expert[i].map(|v| v.map(|x| x as f32)))
+                        .collect(),
+                    expert_weight: f32s(&ro.expert_weight),
                 };
-                let (out, norm) = self.gradient_step(&batch, &coefs, true)?;
+                let mut out = match self.learner {
+                    Learner::Fast => learn::fast_step(
+                        &self.ac_params,
+                        &self.cost_params,
+                        &net_cfg,
+                        &batch,
+                        &coefs,
+                    ),
+                    Learner::Burn => learn::burn_step(
+                        &self.ac,
+                        &self.cost,
+                        &net_cfg,
+                        &batch,
+                        &coefs,
+                        &self.device,
+                    ),
+                };
+                if !out.loss.is_finite() {
+                    return Err(TrainError::NonFinite {
+                        update: self.update,
+                        what: "loss",
+                    });
+                }
+                let norm = ppo::clip_global_norm(&mut out.ac_grads, p.max_grad_norm);
+                ppo::clip_global_norm(&mut out.cost_grads, p.cost_max_grad_norm);
+                if !norm.is_finite() {
+                    return Err(TrainError::NonFinite {
+                        update: self.update,
+                        what: "gradient norm",
+                    });
+                }
+                self.ac_adam.step(&mut self.ac_params, &out.ac_grads);
+                self.cost_adam.step(&mut self.cost_params, &out.cost_grads);
+                if self.learner == Learner::Burn {
+                    self.load_modules();
+                }
                 let l = [out.policy, out.value, out.cost_value, out.imitation];
                 for k in 0..4 {
                     epoch[k] += l[k] / p.minibatches as f64;
@@ -851,106 +819,6 @@ impl Trainer {
         let first = epoch_means.first().copied().unwrap_or_default();
         let last = epoch_means.last().copied().unwrap_or_default();
         Ok((sums.map(|s| s / count.max(1.0)), first, last))
-    }
-
-    /// The loss's coefficients at this update.
-    fn loss_coefs(&self) -> LossCoefs {
-        let p = &self.cfg.ppo;
-        LossCoefs {
-            clip: p.clip as f32,
-            value_coef: p.value_coef as f32,
-            cost_value_coef: p.cost_value_coef as f32,
-            action_std: p.action_std as f32,
-            imitation: self.cfg.imitation.weight(self.steps) as f32,
-        }
-    }
-
-    /// The loss and gradients of `batch`, clipped, then an Adam step of the actor-critic and,
-    /// with `cost`, of the cost critic. Returns the step's losses and its gradient norm.
-    fn gradient_step(
-        &mut self,
-        batch: &MiniBatch,
-        coefs: &LossCoefs,
-        cost: bool,
-    ) -> Result<(learn::StepOut, f64), TrainError> {
-        let net_cfg = self.cfg.net;
-        let mut out = match self.learner {
-            Learner::Fast => {
-                learn::fast_step(&self.ac_params, &self.cost_params, &net_cfg, batch, coefs)
-            }
-            Learner::Burn => {
-                learn::burn_step(&self.ac, &self.cost, &net_cfg, batch, coefs, &self.device)
-            }
-        };
-        if !out.loss.is_finite() {
-            return Err(TrainError::NonFinite {
-                update: self.update,
-                what: "loss",
-            });
-        }
-        let p = &self.cfg.ppo;
-        let norm = ppo::clip_global_norm(&mut out.ac_grads, p.max_grad_norm);
-        if !norm.is_finite() {
-            return Err(TrainError::NonFinite {
-                update: self.update,
-                what: "gradient norm",
-            });
-        }
-        self.ac_adam.step(&mut self.ac_params, &out.ac_grads);
-        if cost {
-            ppo::clip_global_norm(&mut out.cost_grads, p.cost_max_grad_norm);
-            self.cost_adam.step(&mut self.cost_params, &out.cost_grads);
-        }
-        if self.learner == Learner::Burn {
-            self.load_modules();
-        }
-        Ok((out, norm))
-    }
-
-    /// Keeps `ro`'s labelled states and takes `[imitation] replay_steps` imitation-only steps,
-    /// each on the whole sequences of a random mini-batch of envs of a random kept rollout
-    /// (DAgger's aggregated data set). Returns their mean imitation loss (0 without replay).
-    fn replay_steps(&mut self, labelled: Labelled) -> Result<f64, TrainError> {
-        let keep = self.cfg.imitation.replay_rollouts;
-        let coefs = self.loss_coefs();
-        if keep == 0 || coefs.imitation == 0.0 {
-            return Ok(0.0);
-        }
-        self.replay.push_back(labelled);
-        while self.replay.len() > keep {
-            self.replay.pop_front();
-        }
-        let k = LossCoefs {
-            value_coef: 0.0,
-            cost_value_coef: 0.0,
-            ..coefs
-        };
-        let (e, g) = (self.cfg.ppo.num_envs, self.cfg.net.gru);
-        let per = e / self.cfg.ppo.minibatches;
-        let steps = self.cfg.imitation.replay_steps;
-        let mut sum = 0.0;
-        for _ in 0..steps {
-            let r = self.rng.random_range(0..self.replay.len());
-            let envs = rand::seq::index::sample(&mut self.rng, e, per).into_vec();
-            let mut batch = self.replay[r].gather(&envs, e, g);
-            // No advantages and no value coefficients: the step is the imitation term's alone.
-            let n = batch.obs.len();
-            batch.actions = vec![[0.0; 2]; n];
-            for v in [
-                &mut batch.old_logp,
-                &mut batch.old_values,
-                &mut batch.advantages,
-                &mut batch.returns,
-                &mut batch.cost_returns,
-            ] {
-                *v = vec![0.0; n];
-            }
-            sum += self.gradient_step(&batch, &k, false)?.0.imitation;
-        }
-        if self.learner == Learner::Fast {
-            self.load_modules();
-        }
-        Ok(sum / steps.max(1) as f64)
     }
 
     /// Copies the flat parameters into the burn modules (the export's and burn's learner's).
@@ -1002,16 +870,6 @@ impl Trainer {
         let w = dir.join("weights.bin");
         let m = dir.join(CHECKPOINT_FILE);
         let text = toml::to_string(&meta).map_err(|e| ckpt_err(&m, e))?;
-        let r = dir.join(REPLAY_FILE);
-        if self.replay.is_empty() {
-            if r.exists() {
-                std::fs::remove_file(&r).map_err(|e| ckpt_err(&r, e))?;
-            }
-        } else {
-            let mut replay = Vec::new();
-            self.replay.iter().for_each(|l| l.write(&mut replay));
-            write_atomic(&r, &replay)?;
-        }
         write_atomic(&w, &bytes)?;
         write_atomic(&m, text.as_bytes())?;
         Ok(())
@@ -1084,36 +942,6 @@ impl Trainer {
         Ok(t)
     }
 
-    /// The kept rollouts saved in `path` by [`Self::save`].
-    fn read_replay(&self, path: &Path) -> Result<VecDeque<Labelled>, TrainError> {
-        let bytes = std::fs::read(path).map_err(|e| ckpt_err(path, e))?;
-        let f: Vec<f32> = bytes
-            .chunks_exact(4)
-            .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-            .collect();
-        let (e, t_len) = (self.cfg.ppo.num_envs, self.cfg.ppo.rollout_len);
-        let (rows, h0) = (e * t_len, e * self.cfg.net.gru);
-        let per = rows * LABELLED_FLOATS + h0;
-        let kept = f.len() / per;
-        if !bytes.len().is_multiple_of(4)
-            || !f.len().is_multiple_of(per)
-            || kept > self.cfg.imitation.replay_rollouts
-        {
-            return Err(ckpt_err(
-                path,
-                format!(
-                    "{} bytes: not at most {} rollouts of {} bytes",
-                    bytes.len(),
-                    self.cfg.imitation.replay_rollouts,
-                    4 * per
-                ),
-            ));
-        }
-        Ok(f.chunks_exact(per)
-            .map(|c| Labelled::read(c, rows, h0))
-            .collect())
-    }
-
     /// Resumes the run saved in `dir`: the networks, optimisers, lambda, RNGs, statistics and every
     /// env's episode (replayed from its seed and actions) are as they were.
     pub fn resume(dir: &Path) -> Result<Self, TrainError> {
@@ -1151,10 +979,6 @@ impl Trainer {
         t.curves = meta.curves;
         if meta.slots.len() != t.slots.len() {
             return Err(ckpt_err(&m, "env count does not match the config"));
-        }
-        let r = dir.join(REPLAY_FILE);
-        if r.exists() {
-            t.replay = t.read_replay(&r)?;
         }
         for (slot, state) in t.slots.iter_mut().zip(meta.slots) {
             slot.rng = state.rng.restore().map_err(|e| ckpt_err(&m, e))?;

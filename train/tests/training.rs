@@ -53,7 +53,6 @@ fn imitation_pulls_the_mean_towards_the_expert_then_stops() {
         near_m: 1.0,
         // ORCA has no second choice: its label comes twice.
         second_choice_steps: 1.0,
-        ..ImitationConfig::default()
     };
     let mut t = Trainer::new(&cfg).unwrap();
     let rows: Vec<_> = (0..12).map(|_| t.update().unwrap()).collect();
@@ -135,14 +134,15 @@ fn tiny_run_moves_losses_and_lambda_the_right_way() {
     assert_eq!(t.lambda(), 0.0);
 }
 
-/// Four updates straight against two, a checkpoint, a resume and two more: the same run.
-fn resumes_exactly(cfg: &TrainConfig, name: &str) {
-    let dir = std::env::temp_dir().join(format!("sonic-train-{name}-{}", std::process::id()));
-    let mut straight = Trainer::new(cfg).unwrap();
+#[test]
+fn resume_equals_uninterrupted() {
+    let cfg = tiny();
+    let dir = std::env::temp_dir().join(format!("sonic-train-resume-{}", std::process::id()));
+    let mut straight = Trainer::new(&cfg).unwrap();
     for _ in 0..4 {
         straight.update().unwrap();
     }
-    let mut first = Trainer::new(cfg).unwrap();
+    let mut first = Trainer::new(&cfg).unwrap();
     for _ in 0..2 {
         first.update().unwrap();
     }
@@ -158,38 +158,6 @@ fn resumes_exactly(cfg: &TrainConfig, name: &str) {
     assert_eq!(resumed.lambda(), straight.lambda());
     assert_eq!(resumed.steps_done(), straight.steps_done());
     let _ = std::fs::remove_dir_all(&dir);
-}
-
-#[test]
-fn resume_equals_uninterrupted() {
-    resumes_exactly(&tiny(), "resume");
-}
-
-#[test]
-fn replay_steps_fit_kept_rollouts_and_a_resumed_run_keeps_them() {
-    let mut cfg = tiny();
-    cfg.imitation = ImitationConfig {
-        expert: Expert::Orca,
-        coef: 10.0,
-        decay_steps: u64::MAX,
-        replay_rollouts: 2,
-        replay_steps: 3,
-        ..ImitationConfig::default()
-    };
-    let mut t = Trainer::new(&cfg).unwrap();
-    let rows: Vec<_> = (0..3).map(|_| t.update().unwrap()).collect();
-    assert!(rows.iter().all(|r| r.replay_imitation > 0.0));
-    // The replay steps move the actor: without them the run differs.
-    let mut plain = cfg.clone();
-    plain.imitation.replay_rollouts = 0;
-    plain.imitation.replay_steps = 0;
-    let mut p = Trainer::new(&plain).unwrap();
-    for _ in 0..3 {
-        p.update().unwrap();
-    }
-    assert_ne!(p.actor_params(), t.actor_params());
-    // The kept rollouts travel with the checkpoint (replay.bin): resuming is exact.
-    resumes_exactly(&cfg, "replay");
 }
 
 #[test]
