@@ -5,7 +5,7 @@
 //!
 //! `cargo bench -p sonicd --bench rss` (`SONIC_BENCH_STEPS=N` for another step count).
 
-use sonicd::config::StandIn;
+use sonicd::config::BuiltIn;
 use sonicd::stack::{stand_in_with_onnx, step};
 
 const WARM_UP_STEPS: usize = 1000;
@@ -30,7 +30,7 @@ fn main() -> anyhow::Result<()> {
         env!("CARGO_MANIFEST_DIR"),
         "/../models/assets/sonic-cv-s42.onnx"
     );
-    let (mut stack, mut sim, mut onnx) = stand_in_with_onnx(StandIn::Orca, model.as_ref())?;
+    let (mut stack, mut sim, mut onnx) = stand_in_with_onnx(BuiltIn::Orca, model.as_ref())?;
     let mut episodes = 0usize;
     let mut run = |n: usize| -> anyhow::Result<()> {
         for _ in 0..n {

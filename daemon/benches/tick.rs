@@ -10,7 +10,7 @@
 
 use std::time::Instant;
 
-use sonicd::config::StandIn;
+use sonicd::config::BuiltIn;
 use sonicd::runtime::clock_ns;
 use sonicd::stack::{stand_in_with_onnx, start_episode};
 
@@ -66,7 +66,7 @@ fn main() -> anyhow::Result<()> {
         env!("CARGO_MANIFEST_DIR"),
         "/../models/assets/sonic-cv-s42.onnx"
     );
-    let (mut stack, mut sim, mut onnx) = stand_in_with_onnx(StandIn::Orca, model.as_ref())?;
+    let (mut stack, mut sim, mut onnx) = stand_in_with_onnx(BuiltIn::Orca, model.as_ref())?;
 
     let names = [
         "perception",

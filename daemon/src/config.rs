@@ -3,6 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
+use anyhow::Context;
 use serde::{Deserialize, Serialize};
 use sonic_models::actuation::ActuatorConfig;
 use sonic_models::pipeline::PerceptionConfig;
@@ -110,22 +111,45 @@ pub struct DevicesConfig {
 pub struct PolicyConfig {
     /// ONNX file; empty selects `planner`.
     pub model: String,
-    /// The planner without a model.
-    pub planner: StandIn,
+    /// The built-in planner without a model.
+    pub planner: BuiltIn,
     /// ORCA planner: every person is planned around with at least this radius.
     pub orca_person_radius_m: f64,
     /// ORCA planner: predicted positions of each person that are agents besides the current one.
     pub orca_predicted_steps: u32,
 }
 
-/// The planner that stands in for a trained policy.
+/// The planners built into the binary, for `policy.model = ""`.
 #[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
 #[serde(rename_all = "kebab-case")]
-pub enum StandIn {
+pub enum BuiltIn {
+    /// The shipped SoNIC (w/ CV) policy, `models/assets/sonic-cv-s42.onnx`, whose bytes are in
+    /// the binary ([`SONIC_POLICY`]).
+    Sonic,
     /// ORCA on the predicted people.
     Orca,
     /// The constant-velocity planner (the trainer's teacher) on the predicted people.
     Mpc,
+}
+
+/// The shipped SoNIC (w/ CV) policy file, built into the binary (`policy.planner = "sonic"`).
+pub const SONIC_POLICY: &[u8] = include_bytes!("../../models/assets/sonic-cv-s42.onnx");
+
+/// How errors and records name the built-in policy.
+pub const SONIC_POLICY_NAME: &str = "built-in models/assets/sonic-cv-s42.onnx";
+
+impl PolicyConfig {
+    /// The configured policy file's contents and name: the file `model`, else the built-in SoNIC
+    /// policy when `planner` is `sonic`; `None` for the ORCA and MPC planners.
+    pub fn file(&self) -> anyhow::Result<Option<(std::borrow::Cow<'static, [u8]>, String)>> {
+        if !self.model.is_empty() {
+            let bytes = std::fs::read(&self.model)
+                .with_context(|| format!("policy.model = {}", self.model))?;
+            return Ok(Some((bytes.into(), self.model.clone())));
+        }
+        Ok((self.planner == BuiltIn::Sonic)
+            .then(|| (SONIC_POLICY.into(), SONIC_POLICY_NAME.to_owned())))
+    }
 }
 
 /// Operating modes.
@@ -484,6 +508,41 @@ impl Config {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_embedded_defaults_drive_with_the_shipped_sonic_policy() {
+        let cfg = Config::embedded().unwrap();
+        let shipped = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../models/assets/sonic-cv-s42.onnx"
+        );
+        let (bytes, name) = cfg.policy.file().unwrap().unwrap();
+        assert_eq!(&bytes[..], &std::fs::read(shipped).unwrap()[..]);
+        assert_eq!(name, SONIC_POLICY_NAME);
+        // A file wins over the built-in planner; ORCA and MPC need none.
+        let file = PolicyConfig {
+            model: shipped.into(),
+            planner: BuiltIn::Mpc,
+            ..cfg.policy.clone()
+        };
+        assert_eq!(file.file().unwrap().unwrap().1, shipped);
+        for planner in [BuiltIn::Orca, BuiltIn::Mpc] {
+            let p = PolicyConfig {
+                planner,
+                ..cfg.policy.clone()
+            };
+            assert!(p.file().unwrap().is_none());
+        }
+        let missing = PolicyConfig {
+            model: "/nonexistent/policy.onnx".into(),
+            ..cfg.policy
+        };
+        let err = format!("{:#}", missing.file().unwrap_err());
+        assert!(
+            err.contains("policy.model = /nonexistent/policy.onnx"),
+            "{err}"
+        );
+    }
 
     #[test]
     fn the_shipped_file_is_the_embedded_default_and_is_valid() {

@@ -401,16 +401,33 @@ fn recording_files(log: &Path) -> Result<Vec<PathBuf>, ReplayError> {
 
 /// The config to replay with: the recorded one, with the file `overrides` laid over it.
 fn replay_config(info: &RunInfo, overrides: Option<&Path>) -> anyhow::Result<(Config, String)> {
+    // A recording without `policy.planner` is older than the field: its model-less planner was
+    // the MPC one (the built-in SoNIC policy is the default since).
+    let older = info
+        .config_toml
+        .parse::<toml::Table>()
+        .ok()
+        .and_then(|t| t.get("policy")?.get("planner").cloned())
+        .is_none();
+    let legacy = (
+        "recordings before policy.planner",
+        "[policy]\nplanner = \"mpc\"\n",
+    );
     let recorded = ("the recorded config", info.config_toml.as_str());
+    let base: &[(&str, &str)] = if older {
+        &[legacy, recorded]
+    } else {
+        &[recorded]
+    };
     let Some(path) = overrides else {
-        return Ok((Config::from_layers(&[recorded])?, "as recorded".to_owned()));
+        return Ok((Config::from_layers(base)?, "as recorded".to_owned()));
     };
     let text = std::fs::read_to_string(path).map_err(|source| config::ConfigError::Read {
         path: path.to_path_buf(),
         source,
     })?;
     let origin = path.display().to_string();
-    let cfg = Config::from_layers(&[recorded, (&origin, &text)])?;
+    let cfg = Config::from_layers(&[base, &[(&origin, &text)]].concat())?;
     Ok((cfg, format!("as recorded, overridden by {origin}")))
 }
 

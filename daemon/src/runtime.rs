@@ -4,7 +4,7 @@
 //! nodes use the monotonic clock.
 
 use std::fmt::Debug;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
@@ -14,7 +14,7 @@ use iceoryx2::prelude::*;
 use sonic_ipc::services::*;
 use sonic_ipc::{self as ipc, Health, NodeId, StageLatency, Svc};
 
-use crate::config::{Config, StandIn};
+use crate::config::{BuiltIn, Config};
 use crate::nodes::{
     ActuationCore, DecisionCore, PerceptionCore, Planner, PredictionCore, SupervisorCore,
 };
@@ -300,24 +300,26 @@ pub fn prediction(ctx: &Ctx) -> anyhow::Result<()> {
     })
 }
 
-/// Loads the configured planner: the ONNX policy (its dt wins) or the stand-in planner. A policy
-/// trained with another predictor than `perception.predictor` is refused.
+/// Loads the configured planner: the ONNX policy (the file `policy.model`, else the built-in
+/// SoNIC policy; its dt wins) or the ORCA or MPC planner. A policy trained with another predictor
+/// than `perception.predictor` is refused.
 pub fn planner(cfg: &Config) -> anyhow::Result<(Planner, f64)> {
-    if cfg.policy.model.is_empty() {
+    let Some((bytes, name)) = cfg.policy.file()? else {
         let planner = match cfg.policy.planner {
-            StandIn::Orca => Planner::Orca(Default::default()),
-            StandIn::Mpc => Planner::Mpc(Default::default()),
+            BuiltIn::Mpc => Planner::Mpc(Default::default()),
+            // `file` is `Some` for the built-in policy.
+            BuiltIn::Orca | BuiltIn::Sonic => Planner::Orca(Default::default()),
         };
         return Ok((planner, cfg.rates.decision_dt_s));
-    }
-    let path = PathBuf::from(&cfg.policy.model);
-    let policy = sonic_models::policy::OnnxPolicy::load(&path)
-        .with_context(|| format!("policy.model = {}", path.display()))?;
+    };
+    let path = Path::new(&name);
+    let policy = sonic_models::policy::OnnxPolicy::from_bytes(&bytes, path)
+        .with_context(|| format!("policy.model = {name}"))?;
     let predictor = sonic_models::predict::predictor_id(&cfg.perception.predictor)
         .context("perception.predictor.model")?;
     policy
-        .check_predictor(&path, &predictor)
-        .with_context(|| format!("policy.model = {}", path.display()))?;
+        .check_predictor(path, &predictor)
+        .with_context(|| format!("policy.model = {name}"))?;
     let dt = policy.metadata().dt_s;
     Ok((Planner::Onnx(Box::new(policy)), dt))
 }

@@ -16,7 +16,7 @@ use sonic_sim::lidar::{LaserPose, Lidar, LidarConfig, PersonShape};
 use sonic_sim::metrics::{EpisodeMetrics, EpisodeRecorder};
 use sonic_sim::world::{Human, MAX_HUMANS, World, WorldConfig};
 
-use crate::config::{Config, PolicyConfig, StandIn};
+use crate::config::{BuiltIn, Config, PolicyConfig};
 use crate::nodes::{
     ActuationCore, DecisionCore, PerceptionCore, Planner, PredictionCore, SupervisorCore,
     scan_message, secs,
@@ -185,7 +185,7 @@ impl Stack {
 /// goal, to decide on the same inputs (the stand-in drives: its scans are those of a robot
 /// crossing the crowd). What the benchmarks and the allocation test run.
 pub fn stand_in_with_onnx(
-    stand_in: StandIn,
+    stand_in: BuiltIn,
     model: &Path,
 ) -> anyhow::Result<(Stack, SimWorld, DecisionCore)> {
     let mut cfg = Config::embedded()?;

@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 
 use sonic_models::observation::Observation;
 use sonic_models::policy::{OnnxPolicy, PolicyInput, PolicyOutput};
-use sonicd::config::StandIn;
+use sonicd::config::BuiltIn;
 use sonicd::nodes::DecisionCore;
 use sonicd::stack::{SimWorld, Stack, stand_in_with_onnx, step};
 
@@ -96,7 +96,7 @@ fn the_counter_sees_allocations_and_frees() {
 
 #[test]
 fn stand_in_stacks_allocate_nothing_per_tick() {
-    for stand_in in [StandIn::Orca, StandIn::Mpc] {
+    for stand_in in [BuiltIn::Orca, BuiltIn::Mpc] {
         let (mut stack, mut sim, _) = stand_in_with_onnx(stand_in, &model_path()).unwrap();
         for _ in 0..WARM_UP_STEPS {
             step(&mut stack, &mut sim);
@@ -154,7 +154,7 @@ fn orca_step(
 /// and the two input tensors it takes by value, and frees them before the step returns.
 #[test]
 fn onnx_decision_allocates_only_inside_tract_and_frees_it_all() {
-    let (mut stack, mut sim, mut onnx) = stand_in_with_onnx(StandIn::Orca, &model_path()).unwrap();
+    let (mut stack, mut sim, mut onnx) = stand_in_with_onnx(BuiltIn::Orca, &model_path()).unwrap();
     for _ in 0..WARM_UP_STEPS {
         let (odom, now_ns) = orca_step(&mut stack, &mut sim, &mut onnx);
         onnx.step(now_ns, &stack.predictions, &odom);

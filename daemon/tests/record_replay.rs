@@ -279,18 +279,19 @@ fn replay_is_bit_identical_and_diverges_under_another_speed_limit() {
     let [recorded, replayed, identical, cut] = row(&out, "sonic/wheels");
     assert!(recorded > scans && replayed == recorded && identical == recorded && cut == 0);
 
-    // The same inputs through a pipeline with another speed limit: the decisions differ.
+    // The same inputs through a pipeline with another speed limit: the policy decides the same
+    // from the same recorded scans and odometry, and the clipped wheel commands differ.
     let slow = dir.join("slow.toml");
     std::fs::write(&slow, "[robot]\nmax_speed_mps = 0.5\n").unwrap();
     let (code, out) = replay(&log, &["--config", slow.to_str().unwrap()]);
     assert_eq!(code, Some(1), "{out}");
     assert!(out.contains("overridden by"), "{out}");
     assert!(
-        out.contains("diverged: first at sonic/decision") && out.contains("field vel_mps["),
+        out.contains("diverged: first at sonic/wheels") && out.contains("field wheels_rad_s["),
         "{out}"
     );
-    let [_, _, identical, _] = row(&out, "sonic/decision");
-    assert!(identical < scans, "{out}");
+    let [recorded, _, identical, _] = row(&out, "sonic/wheels");
+    assert!(identical < recorded, "{out}");
 
     // An mcap without the recorder node's description is refused as bad input.
     let bare = dir.join("bare.mcap");

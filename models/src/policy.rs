@@ -152,8 +152,15 @@ fn parse_meta<T: std::str::FromStr>(
 impl OnnxPolicy {
     /// Loads, checks, optimises and plans the policy at `path`.
     pub fn load(path: &Path) -> Result<Self, PolicyError> {
+        let bytes = std::fs::read(path).map_err(|e| load_err(path, e))?;
+        Self::from_bytes(&bytes, path)
+    }
+
+    /// Checks, optimises and plans the policy file whose contents are `bytes`; `path` names it
+    /// in errors.
+    pub fn from_bytes(bytes: &[u8], path: &Path) -> Result<Self, PolicyError> {
         let proto = onnx()
-            .proto_model_for_path(path)
+            .proto_model_for_read(&mut &bytes[..])
             .map_err(|e| load_err(path, e))?;
         let all: BTreeMap<String, String> = proto
             .metadata_props

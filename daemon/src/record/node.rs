@@ -52,14 +52,9 @@ pub fn fnv1a64(bytes: &[u8]) -> u64 {
     })
 }
 
-/// The checksum of the configured policy file, if one is configured.
+/// The checksum of the configured policy file (the built-in one included), if a policy drives.
 pub fn model_checksum(cfg: &Config) -> anyhow::Result<Option<u64>> {
-    if cfg.policy.model.is_empty() {
-        return Ok(None);
-    }
-    let bytes = std::fs::read(&cfg.policy.model)
-        .with_context(|| format!("policy.model = {}", cfg.policy.model))?;
-    Ok(Some(fnv1a64(&bytes)))
+    Ok(cfg.policy.file()?.map(|(bytes, _)| fnv1a64(&bytes)))
 }
 
 impl RunInfo {
