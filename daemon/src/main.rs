@@ -18,7 +18,8 @@ use sonic_sim::lidar::LidarConfig;
 use sonic_sim::metrics::{Summary, TABLE_HEADER, table_row};
 use sonic_sim::world::{Scenario, WorldConfig};
 use sonicd::cli::{self, BAD_INPUT, Verbosity};
-use sonicd::config::Config;
+use sonicd::config::{Config, SONIC_POLICY_NAME};
+use sonicd::nodes::Planner;
 use sonicd::record::node::SimRun;
 use sonicd::runtime::{self, Ctx, TopicOnly};
 use sonicd::signals;
@@ -236,10 +237,29 @@ fn replay(log: &Path, overrides: Option<&Path>) -> anyhow::Result<()> {
 }
 
 fn check_config(ctx: &Ctx) -> anyhow::Result<()> {
-    let (_, dt) = runtime::planner(&ctx.cfg)?;
+    let (planner, dt) = runtime::planner(&ctx.cfg)?;
     sonic_models::pipeline::Perception::new(&ctx.cfg.perception).context("perception section")?;
+    let what = match &planner {
+        Planner::Onnx(policy) => {
+            let m = policy.metadata();
+            let file = match ctx.cfg.policy.model.as_str() {
+                "" => SONIC_POLICY_NAME,
+                path => path,
+            };
+            format!(
+                "policy {file} ({} {}, {} steps, seed {}, predictor {})",
+                m.preset,
+                m.variant,
+                m.steps,
+                m.seed,
+                policy.predictor()
+            )
+        }
+        Planner::Orca(_) => "the ORCA planner".to_owned(),
+        Planner::Mpc(_) => "the MPC planner".to_owned(),
+    };
     println!(
-        "config ok: decision every {dt} s, actuation at {} Hz",
+        "config ok: {what}, decision every {dt} s, actuation at {} Hz",
         ctx.cfg.rates.actuation_hz
     );
     Ok(())

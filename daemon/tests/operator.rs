@@ -373,5 +373,17 @@ fn a_policy_is_refused_beside_a_predictor_it_was_not_trained_with() {
         &check(&cv_policy, Some(&dir.join("none.onnx"))),
         &["none.onnx"],
     );
+    // No file: the built-in policy (the embedded default) drives, and check-config says which;
+    // it is the constant-velocity one, refused beside the learned predictor too.
+    let out = check(Path::new(""), None);
+    let said = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success() && said.contains("policy built-in models/assets/sonic-cv-s42.onnx"),
+        "{said}"
+    );
+    assert_refused(
+        &check(Path::new(""), Some(&gst)),
+        &["sonic.predictor", "built-in", "gst:"],
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
