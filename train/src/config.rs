@@ -289,6 +289,11 @@ pub struct TrainConfig {
     pub imitation: ImitationConfig,
     /// Save a checkpoint every this many updates (F.1: 200).
     pub checkpoint_every: u64,
+    /// The exported policy is the mean of the actor-critic's parameters after each of the run's
+    /// last this many updates (all of them in a shorter run; 0: the last update's parameters
+    /// alone, as in F). Not in the paper.
+    #[serde(default)]
+    pub average_updates: u64,
     /// The environment (world + perception). Training uses the training-phase danger test
     /// (`ground_truth_futures = false`, A.8) and seeds below 2^32.
     pub env: SonicEnvConfig,
@@ -336,6 +341,7 @@ impl Default for TrainConfig {
                 second_choice_steps: 1.0,
             },
             checkpoint_every: 20,
+            average_updates: 80,
             env,
         }
     }
@@ -357,6 +363,7 @@ impl TrainConfig {
             lagrange: LagrangeConfig::default(),
             imitation: ImitationConfig::default(),
             checkpoint_every: 200,
+            average_updates: 0,
             env,
         }
     }

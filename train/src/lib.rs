@@ -25,11 +25,12 @@ pub mod trainer;
 pub use config::{TrainConfig, Variant};
 pub use trainer::{TrainError, Trainer};
 
-/// Writes the actor of `trainer` to `path` as ONNX (see [`export`]).
+/// Writes the actor of `trainer` to `path` as ONNX (see [`export`]): the mean over the averaged
+/// updates once there are any ([`Trainer::policy_net`]).
 pub fn export_policy(trainer: &Trainer, path: &std::path::Path) -> Result<(), export::ExportError> {
     let cfg = trainer.config();
     export::export(
-        trainer.actor_critic(),
+        &trainer.policy_net(),
         &cfg.net,
         &export::ExportInfo {
             config: cfg,

@@ -237,8 +237,12 @@ struct CheckpointMeta {
     ac_adam_t: u64,
     cost_adam_t: u64,
     /// Sizes of the tensors in weights.bin, in order: actor-critic params, cost critic params,
-    /// actor-critic Adam m and v, cost critic Adam m and v.
+    /// actor-critic Adam m and v, cost critic Adam m and v, then the sums of the actor-critic's
+    /// params over the averaged updates when there are any.
     tensor_sizes: Vec<usize>,
+    /// Updates summed into the average (`average_updates`).
+    #[serde(default)]
+    averaged: u64,
 }
 
 /// Mean [policy, value, cost value, imitation] loss of one PPO epoch.
@@ -283,6 +287,9 @@ pub struct Trainer {
     started: Instant,
     wall_offset_s: f64,
     learner: Learner,
+    /// The actor-critic's parameters summed over the last `average_updates` updates so far, and
+    /// how many.
+    average: (Vec<Vec<f32>>, u64),
 }
 
 /// The checkpoint's metadata file in a run directory (the weights are in `weights.bin`).
@@ -360,6 +367,7 @@ impl Trainer {
             started: Instant::now(),
             wall_offset_s: 0.0,
             learner: Learner::default(),
+            average: (Vec::new(), 0),
         })
     }
 
@@ -407,6 +415,21 @@ impl Trainer {
     /// Actor-critic parameters (flat, visiting order).
     pub fn actor_params(&self) -> &[Vec<f32>] {
         &self.ac_params
+    }
+
+    /// The actor-critic to export: the mean of its parameters over the averaged updates
+    /// (`average_updates`), or the current network before the first of them.
+    pub fn policy_net(&self) -> ActorCritic {
+        let (sums, count) = &self.average;
+        if *count == 0 {
+            return self.ac.clone();
+        }
+        let k = *count as f32;
+        let mean: Vec<Vec<f32>> = sums
+            .iter()
+            .map(|s| s.iter().map(|v| v / k).collect())
+            .collect();
+        net::load(self.ac.clone(), &mean)
     }
 
     /// Cost critic parameters (flat, visiting order).
@@ -506,6 +529,16 @@ impl Trainer {
         let learn_cpu_s = fastnet::cpu_seconds(CpuClock::Process) - cpu_learn;
         self.update += 1;
         self.steps += n as u64;
+        if self.update + self.cfg.average_updates > self.cfg.num_updates() {
+            let (sums, count) = &mut self.average;
+            if *count == 0 {
+                *sums = self.ac_params.iter().map(|p| vec![0.0; p.len()]).collect();
+            }
+            for (s, p) in sums.iter_mut().zip(&self.ac_params) {
+                s.iter_mut().zip(p).for_each(|(s, p)| *s += p);
+            }
+            *count += 1;
+        }
         let mut row = self.curve_row(
             losses,
             n as f64 / t_start.elapsed().as_secs_f64(),
@@ -839,6 +872,7 @@ impl Trainer {
             .chain(&self.ac_adam.v)
             .chain(&self.cost_adam.m)
             .chain(&self.cost_adam.v)
+            .chain(&self.average.0)
             .collect();
         let meta = CheckpointMeta {
             config: self.cfg.clone(),
@@ -860,6 +894,7 @@ impl Trainer {
             ac_adam_t: self.ac_adam.t,
             cost_adam_t: self.cost_adam.t,
             tensor_sizes: tensors.iter().map(|t| t.len()).collect(),
+            averaged: self.average.1,
         };
         let mut bytes = Vec::with_capacity(tensors.iter().map(|t| t.len() * 4).sum());
         for t in tensors {
@@ -950,13 +985,13 @@ impl Trainer {
         let (meta, mut tensors) = Self::read_checkpoint(dir)?;
         let mut t = Self::new(&meta.config)?;
         let (na, nc) = (t.ac_params.len(), t.cost_params.len());
-        if tensors.len() != 3 * (na + nc) {
+        let expected = 3 * (na + nc) + if meta.averaged > 0 { na } else { 0 };
+        if tensors.len() != expected {
             return Err(ckpt_err(
                 &w,
                 format!(
-                    "{} tensors, expected {} for this network",
-                    tensors.len(),
-                    3 * (na + nc)
+                    "{} tensors, expected {expected} for this network",
+                    tensors.len()
                 ),
             ));
         }
@@ -967,6 +1002,7 @@ impl Trainer {
         t.ac_adam.v = take(na);
         t.cost_adam.m = take(nc);
         t.cost_adam.v = take(nc);
+        t.average = (take(na), meta.averaged);
         t.ac_adam.t = meta.ac_adam_t;
         t.cost_adam.t = meta.cost_adam_t;
         t.update = meta.update;

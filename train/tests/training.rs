@@ -161,6 +161,48 @@ fn resume_equals_uninterrupted() {
 }
 
 #[test]
+fn the_exported_policy_averages_the_last_updates_and_a_resume_keeps_the_sums() {
+    let mut cfg = tiny();
+    cfg.total_steps = 4 * cfg.steps_per_update();
+    cfg.average_updates = 2;
+    let mut t = Trainer::new(&cfg).unwrap();
+    let mut after = Vec::new();
+    for _ in 0..4 {
+        t.update().unwrap();
+        after.push(t.actor_params().to_vec());
+    }
+    // Before the window the export is the current network; in it, the mean of updates 3 and 4.
+    let flat = |net: &sonic_train::net::ActorCritic| -> Vec<Vec<f32>> {
+        sonic_train::net::flatten(net)
+            .into_iter()
+            .map(|p| p.values)
+            .collect()
+    };
+    let mean: Vec<Vec<f32>> = after[2]
+        .iter()
+        .zip(&after[3])
+        .map(|(a, b)| a.iter().zip(b).map(|(a, b)| (a + b) / 2.0).collect())
+        .collect();
+    let exported = flat(&t.policy_net());
+    for (e, m) in exported.iter().flatten().zip(mean.iter().flatten()) {
+        assert!((e - m).abs() <= 1e-6 * m.abs().max(1.0), "{e} against {m}");
+    }
+    assert_ne!(exported, after[3]);
+    // Saved inside the window and resumed, the run exports the same average.
+    let dir = std::env::temp_dir().join(format!("sonic-train-average-{}", std::process::id()));
+    let mut first = Trainer::new(&cfg).unwrap();
+    for _ in 0..3 {
+        first.update().unwrap();
+    }
+    assert_eq!(flat(&first.policy_net()), after[2]);
+    first.save(&dir).unwrap();
+    let mut resumed = Trainer::resume(&dir).unwrap();
+    resumed.update().unwrap();
+    assert_eq!(flat(&resumed.policy_net()), exported);
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
 fn same_config_same_run_whatever_the_thread_count() {
     let cfg = tiny();
     let run = |threads: usize| {
