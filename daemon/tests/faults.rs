@@ -362,7 +362,11 @@ impl Rig {
             );
         };
         self.watch(Duration::from_millis(500));
-        let after = self.wheels_since(zero);
+        // The frames from the first zero one on, in arrival order: frames read in one batch share
+        // a stamp, so the ramp's last non-zero frames may carry the zero frame's.
+        let since = self.wheels_since(from_ns);
+        let first = since.iter().position(|w| w.1 == [0; 4]).unwrap_or(0);
+        let after = &since[first..];
         assert!(after.len() >= 20, "{} frames after the stop", after.len());
         assert!(
             after.iter().all(|w| w.1 == [0; 4]),
