@@ -138,17 +138,30 @@ pub const SONIC_POLICY: &[u8] = include_bytes!("../../models/assets/sonic-cv-s42
 /// How errors and records name the built-in policy.
 pub const SONIC_POLICY_NAME: &str = "built-in models/assets/sonic-cv-s42.onnx";
 
+/// A policy file's contents (read, or the built-in bytes) and its name.
+pub type PolicyFile<'a> = (std::borrow::Cow<'static, [u8]>, &'a str);
+
 impl PolicyConfig {
-    /// The configured policy file's contents and name: the file `model`, else the built-in SoNIC
-    /// policy when `planner` is `sonic`; `None` for the ORCA and MPC planners.
-    pub fn file(&self) -> anyhow::Result<Option<(std::borrow::Cow<'static, [u8]>, String)>> {
+    /// The name of the configured policy file: `model`, else the built-in SoNIC policy's when
+    /// `planner` is `sonic`; `None` for the ORCA and MPC planners.
+    pub fn file_name(&self) -> Option<&str> {
         if !self.model.is_empty() {
-            let bytes = std::fs::read(&self.model)
-                .with_context(|| format!("policy.model = {}", self.model))?;
-            return Ok(Some((bytes.into(), self.model.clone())));
+            return Some(&self.model);
         }
-        Ok((self.planner == BuiltIn::Sonic)
-            .then(|| (SONIC_POLICY.into(), SONIC_POLICY_NAME.to_owned())))
+        (self.planner == BuiltIn::Sonic).then_some(SONIC_POLICY_NAME)
+    }
+
+    /// The configured policy file's contents and name ([`Self::file_name`]).
+    pub fn file(&self) -> anyhow::Result<Option<PolicyFile<'_>>> {
+        let Some(name) = self.file_name() else {
+            return Ok(None);
+        };
+        if self.model.is_empty() {
+            return Ok(Some((SONIC_POLICY.into(), name)));
+        }
+        let bytes =
+            std::fs::read(&self.model).with_context(|| format!("policy.model = {}", self.model))?;
+        Ok(Some((bytes.into(), name)))
     }
 }
 

@@ -18,7 +18,7 @@ use sonic_sim::lidar::LidarConfig;
 use sonic_sim::metrics::{Summary, TABLE_HEADER, table_row};
 use sonic_sim::world::{Scenario, WorldConfig};
 use sonicd::cli::{self, BAD_INPUT, Verbosity};
-use sonicd::config::{Config, SONIC_POLICY_NAME};
+use sonicd::config::Config;
 use sonicd::nodes::Planner;
 use sonicd::record::node::SimRun;
 use sonicd::runtime::{self, Ctx, TopicOnly};
@@ -242,10 +242,7 @@ fn check_config(ctx: &Ctx) -> anyhow::Result<()> {
     let what = match &planner {
         Planner::Onnx(policy) => {
             let m = policy.metadata();
-            let file = match ctx.cfg.policy.model.as_str() {
-                "" => SONIC_POLICY_NAME,
-                path => path,
-            };
+            let file = ctx.cfg.policy.file_name().unwrap_or_default();
             format!(
                 "policy {file} ({} {}, {} steps, seed {}, predictor {})",
                 m.preset,

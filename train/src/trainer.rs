@@ -532,10 +532,11 @@ impl Trainer {
         if self.update + self.cfg.average_updates > self.cfg.num_updates() {
             let (sums, count) = &mut self.average;
             if *count == 0 {
-                *sums = self.ac_params.iter().map(|p| vec![0.0; p.len()]).collect();
-            }
-            for (s, p) in sums.iter_mut().zip(&self.ac_params) {
-                s.iter_mut().zip(p).for_each(|(s, p)| *s += p);
+                *sums = self.ac_params.clone();
+            } else {
+                for (s, p) in sums.iter_mut().zip(&self.ac_params) {
+                    s.iter_mut().zip(p).for_each(|(s, p)| *s += p);
+                }
             }
             *count += 1;
         }
