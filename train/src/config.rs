@@ -94,8 +94,8 @@ pub struct PpoConfig {
     pub minibatches: usize,
     /// Actor-critic learning rate (F.1: 3e-5).
     pub lr: f64,
-    /// Actor-critic learning rate at the run's last step, reached linearly from `lr` (absent:
-    /// `lr` throughout, as in F.1).
+    /// Actor-critic learning rate at the run's last step (or at the imitation handover), reached
+    /// linearly from `lr` (absent: `lr` throughout, as in F.1).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub lr_final: Option<f64>,
     /// Cost critic learning rate (F.1: 1.5e-5).
@@ -235,6 +235,14 @@ pub struct ImitationConfig {
     /// label too (`sonic_sim::oracle::constant_velocity_choices`; 0: the first choice only). A
     /// state's imitation term is the distance to the nearer of the two.
     pub second_choice_steps: f64,
+    /// Environment steps after which imitation hands the run over to PPO-Lagrangian (0: no
+    /// handover; a multiple of the steps per update): from there on the imitation weight is
+    /// `handover_coef`, the actor-critic's learning-rate schedule has ended (it reaches
+    /// `ppo.lr_final` here instead of at the run's last step, then holds) and its Adam moments
+    /// restart, as a fine-tune's do, since its loss has changed scale. Lambda goes on.
+    pub handover_steps: u64,
+    /// Imitation weight after the handover.
+    pub handover_coef: f64,
 }
 
 impl Default for ImitationConfig {
@@ -246,6 +254,8 @@ impl Default for ImitationConfig {
             near_weight: 0.0,
             near_m: 1.0,
             second_choice_steps: 0.0,
+            handover_steps: 0,
+            handover_coef: 0.0,
         }
     }
 }
@@ -253,10 +263,15 @@ impl Default for ImitationConfig {
 impl ImitationConfig {
     /// The weight of the imitation loss after `steps` environment steps (0 without an expert).
     pub fn weight(&self, steps: u64) -> f64 {
-        if self.expert == Expert::None || steps >= self.decay_steps {
-            return 0.0;
+        if self.expert == Expert::None {
+            0.0
+        } else if self.handover_steps > 0 && steps >= self.handover_steps {
+            self.handover_coef
+        } else if steps >= self.decay_steps {
+            0.0
+        } else {
+            self.coef * (1.0 - steps as f64 / self.decay_steps as f64)
         }
-        self.coef * (1.0 - steps as f64 / self.decay_steps as f64)
     }
 
     /// The weight of one state's imitation term, the nearest visible person `surface_m` away.
@@ -339,6 +354,7 @@ impl Default for TrainConfig {
                 near_weight: 4.0,
                 near_m: 1.0,
                 second_choice_steps: 1.0,
+                ..ImitationConfig::default()
             },
             checkpoint_every: 20,
             average_updates: 80,
@@ -381,6 +397,15 @@ impl TrainConfig {
     /// Environment steps per update.
     pub fn steps_per_update(&self) -> u64 {
         (self.ppo.num_envs * self.ppo.rollout_len) as u64
+    }
+
+    /// Environment steps over which the actor-critic's learning rate falls from `ppo.lr` to
+    /// `ppo.lr_final`: the whole run, or the steps before the handover.
+    pub fn lr_schedule_steps(&self) -> u64 {
+        match self.imitation.handover_steps {
+            0 => self.total_steps,
+            h => h,
+        }
     }
 
     /// Number of updates for `total_steps`.
@@ -445,9 +470,25 @@ impl TrainConfig {
                 return Err(bad(field, v, format!("a finite number in [{lo}, {hi}]")));
             }
         }
-        let c = self.imitation.coef;
-        if !(c.is_finite() && (0.0..=1e6).contains(&c)) {
-            return Err(bad("imitation.coef", c, "a finite number in [0, 1e6]"));
+        for (field, c) in [
+            ("imitation.coef", self.imitation.coef),
+            ("imitation.handover_coef", self.imitation.handover_coef),
+        ] {
+            if !(c.is_finite() && (0.0..=1e6).contains(&c)) {
+                return Err(bad(field, c, "a finite number in [0, 1e6]"));
+            }
+        }
+        let h = self.imitation.handover_steps;
+        let per = self.steps_per_update();
+        if h > 0 && (!h.is_multiple_of(per) || h >= self.total_steps) {
+            return Err(bad(
+                "imitation.handover_steps",
+                h,
+                format!(
+                    "0 or a multiple of the {per} steps per update below total_steps {}",
+                    self.total_steps
+                ),
+            ));
         }
         if self.lagrange.window == 0 {
             return Err(bad("lagrange.window", 0, "at least 1"));
@@ -498,6 +539,37 @@ mod tests {
             ..c
         };
         assert_eq!(none.weight(0), 0.0);
+    }
+
+    #[test]
+    fn at_the_handover_the_imitation_weight_and_the_learning_rate_schedule_change() {
+        let mut cfg = TrainConfig::default();
+        let per = cfg.steps_per_update();
+        cfg.total_steps = 10 * per;
+        assert_eq!(cfg.lr_schedule_steps(), 10 * per);
+        cfg.imitation.handover_steps = 6 * per;
+        cfg.imitation.handover_coef = 10.0;
+        cfg.validate().unwrap();
+        let im = &cfg.imitation;
+        assert_eq!(
+            im.weight(6 * per - 1),
+            1000.0 * (1.0 - (6 * per - 1) as f64 / 1e9)
+        );
+        assert_eq!(im.weight(6 * per), 10.0);
+        assert_eq!(im.weight(9 * per), 10.0);
+        assert_eq!(cfg.lr_schedule_steps(), 6 * per);
+        for steps in [6 * per, 9 * per] {
+            let lr = cfg.ppo.lr_at(steps, cfg.lr_schedule_steps());
+            assert!((lr - 1e-4).abs() < 1e-15, "{lr}");
+        }
+        for bad_steps in [6 * per + 1, 10 * per] {
+            cfg.imitation.handover_steps = bad_steps;
+            let err = cfg.validate().unwrap_err();
+            assert_eq!(err.field, "imitation.handover_steps", "{err}");
+        }
+        cfg.imitation.handover_steps = 6 * per;
+        cfg.imitation.handover_coef = f64::NAN;
+        assert_eq!(cfg.validate().unwrap_err().field, "imitation.handover_coef");
     }
 
     #[test]
@@ -558,5 +630,45 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("expert") && err.contains("human"), "{err}");
+    }
+
+    #[test]
+    fn the_recipes_in_the_repository_are_valid_overlays_of_the_defaults() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR"));
+        let mut recipes = Vec::new();
+        for entry in std::fs::read_dir(dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") && !path.ends_with("Cargo.toml") {
+                let text = std::fs::read_to_string(&path).unwrap();
+                let cfg = TrainConfig::default()
+                    .overlay(&text)
+                    .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                cfg.validate()
+                    .unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+                recipes.push((path.file_name().unwrap().to_owned(), cfg));
+            }
+        }
+        let (_, cv) = recipes
+            .iter()
+            .find(|(name, _)| name == "sonic-cv.toml")
+            .expect("train/sonic-cv.toml");
+        assert_eq!(cv.env.world.scenario, sonic_sim::world::Scenario::Rushing);
+        assert_eq!(
+            cv.imitation.handover_steps,
+            TrainConfig::default().total_steps
+        );
+        // The exported average is of updates after the handover.
+        let after = (cv.total_steps - cv.imitation.handover_steps) / cv.steps_per_update();
+        assert!(
+            cv.average_updates <= after,
+            "{after} updates after the handover"
+        );
+        // train/gst.toml is laid over it: the same recipe with the learned predictor.
+        let gst = std::fs::read_to_string(dir.join("gst.toml")).unwrap();
+        let both = cv.overlay(&gst).unwrap();
+        assert_eq!(both.imitation, cv.imitation);
+        assert_eq!(both.env.world, cv.env.world);
+        assert_ne!(both.env.perception, cv.env.perception);
+        assert!(recipes.len() >= 2, "{recipes:?}");
     }
 }

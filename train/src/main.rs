@@ -32,9 +32,10 @@ enum Command {
         #[arg(long)]
         out: PathBuf,
         /// Training config (TOML, any subset of the fields of TrainConfig, over the tuned defaults
-        /// or over --paper); flags below override it.
+        /// or over --paper); repeated, each file overlays the ones before; flags below override
+        /// them.
         #[arg(long)]
-        config: Option<PathBuf>,
+        config: Vec<PathBuf>,
         /// Start from the paper's hyper-parameters (F.1) instead of the tuned defaults.
         #[arg(long)]
         paper: bool,
@@ -167,8 +168,7 @@ fn main() -> anyhow::Result<()> {
                 );
                 t
             } else {
-                let cfg =
-                    build_config(config.as_deref(), paper, preset, variant, steps, envs, seed)?;
+                let cfg = build_config(&config, paper, preset, variant, steps, envs, seed)?;
                 match init {
                     Some(dir) => Trainer::init_from(&cfg, &dir)
                         .with_context(|| format!("starting from {}", dir.display()))?,
@@ -297,7 +297,7 @@ fn train_predictor(out: &Path, data: &Path, config: Option<&Path>) -> anyhow::Re
 }
 
 fn build_config(
-    path: Option<&Path>,
+    paths: &[PathBuf],
     paper: bool,
     preset: Option<String>,
     variant: Option<String>,
@@ -310,7 +310,7 @@ fn build_config(
     } else {
         TrainConfig::default()
     };
-    if let Some(p) = path {
+    for p in paths {
         let text =
             std::fs::read_to_string(p).with_context(|| format!("reading {}", p.display()))?;
         cfg = cfg

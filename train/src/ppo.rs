@@ -121,6 +121,15 @@ impl Adam {
         }
     }
 
+    /// Forgets the moments and the step count, as if new.
+    pub fn restart(&mut self) {
+        self.m
+            .iter_mut()
+            .chain(&mut self.v)
+            .for_each(|t| t.fill(0.0));
+        self.t = 0;
+    }
+
     /// One step: `params[i] -= lr m_hat / (sqrt(v_hat) + eps)` from gradients `grads`.
     pub fn step(&mut self, params: &mut [Vec<f32>], grads: &[Vec<f32>]) {
         let (b1, b2) = (0.9f64, 0.999f64);

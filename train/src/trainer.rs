@@ -762,7 +762,11 @@ impl Trainer {
             action_std: p.action_std as f32,
             imitation: self.cfg.imitation.weight(self.steps) as f32,
         };
-        self.ac_adam.lr = p.lr_at(self.steps, self.cfg.total_steps);
+        let handover = self.cfg.imitation.handover_steps;
+        if handover > 0 && handover == self.steps {
+            self.ac_adam.restart();
+        }
+        self.ac_adam.lr = p.lr_at(self.steps, self.cfg.lr_schedule_steps());
         let mut count = 0.0f64;
         let mut order: Vec<usize> = (0..e).collect();
         let mut epoch_means = Vec::with_capacity(p.epochs);

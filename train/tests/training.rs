@@ -53,6 +53,7 @@ fn imitation_pulls_the_mean_towards_the_expert_then_stops() {
         near_m: 1.0,
         // ORCA has no second choice: its label comes twice.
         second_choice_steps: 1.0,
+        ..ImitationConfig::default()
     };
     let mut t = Trainer::new(&cfg).unwrap();
     let rows: Vec<_> = (0..12).map(|_| t.update().unwrap()).collect();
@@ -157,6 +158,55 @@ fn resume_equals_uninterrupted() {
     assert_eq!(resumed.cost_params(), straight.cost_params());
     assert_eq!(resumed.lambda(), straight.lambda());
     assert_eq!(resumed.steps_done(), straight.steps_done());
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_run_hands_over_from_imitation_once_and_a_resume_across_the_handover_equals_uninterrupted() {
+    let mut cfg = tiny();
+    let per = cfg.steps_per_update();
+    cfg.total_steps = 4 * per;
+    cfg.imitation = ImitationConfig {
+        expert: Expert::Orca,
+        coef: 10.0,
+        decay_steps: u64::MAX,
+        handover_steps: 2 * per,
+        handover_coef: 0.0,
+        ..ImitationConfig::default()
+    };
+    let dir = std::env::temp_dir().join(format!("sonic-train-handover-{}", std::process::id()));
+    let adam_steps = |t: &Trainer| -> u64 {
+        t.save(&dir).unwrap();
+        let text = std::fs::read_to_string(dir.join("checkpoint.toml")).unwrap();
+        // (Not parsed as a toml::Table: the RNG states hold integers above i64's range.)
+        let line = text
+            .lines()
+            .find(|l| l.starts_with("ac_adam_t = "))
+            .unwrap();
+        line["ac_adam_t = ".len()..].parse().unwrap()
+    };
+    let per_update = (cfg.ppo.epochs * cfg.ppo.minibatches) as u64;
+    let mut straight = Trainer::new(&cfg).unwrap();
+    let mut rows = Vec::new();
+    for _ in 0..4 {
+        rows.push(straight.update().unwrap());
+    }
+    assert!(rows[..2].iter().all(|r| r.imitation_loss > 0.0));
+    assert!(rows[2..].iter().all(|r| r.imitation_loss == 0.0));
+    // The actor-critic's Adam restarted at the handover: two updates of steps since.
+    assert_eq!(adam_steps(&straight), 2 * per_update);
+    let mut first = Trainer::new(&cfg).unwrap();
+    for _ in 0..2 {
+        first.update().unwrap();
+    }
+    assert_eq!(adam_steps(&first), 2 * per_update);
+    let mut resumed = Trainer::resume(&dir).unwrap();
+    for _ in 0..2 {
+        resumed.update().unwrap();
+    }
+    assert_eq!(resumed.actor_params(), straight.actor_params());
+    assert_eq!(resumed.cost_params(), straight.cost_params());
+    assert_eq!(resumed.lambda(), straight.lambda());
     let _ = std::fs::remove_dir_all(&dir);
 }
 
