@@ -452,6 +452,13 @@ impl TrainConfig {
             ("lagrange.lr", self.lagrange.lr, 0.0, 10.0),
             ("lagrange.cost_limit", self.lagrange.cost_limit, 0.0, 1e6),
             ("penalty_coef", self.penalty_coef, 0.0, 1e6),
+            ("imitation.coef", self.imitation.coef, 0.0, 1e6),
+            (
+                "imitation.handover_coef",
+                self.imitation.handover_coef,
+                0.0,
+                1e6,
+            ),
             (
                 "imitation.near_weight",
                 self.imitation.near_weight,
@@ -468,14 +475,6 @@ impl TrainConfig {
         ] {
             if !(v.is_finite() && v >= lo && v <= hi) {
                 return Err(bad(field, v, format!("a finite number in [{lo}, {hi}]")));
-            }
-        }
-        for (field, c) in [
-            ("imitation.coef", self.imitation.coef),
-            ("imitation.handover_coef", self.imitation.handover_coef),
-        ] {
-            if !(c.is_finite() && (0.0..=1e6).contains(&c)) {
-                return Err(bad(field, c, "a finite number in [0, 1e6]"));
             }
         }
         let h = self.imitation.handover_steps;

@@ -135,21 +135,22 @@ fn tiny_run_moves_losses_and_lambda_the_right_way() {
     assert_eq!(t.lambda(), 0.0);
 }
 
-#[test]
-fn resume_equals_uninterrupted() {
-    let cfg = tiny();
-    let dir = std::env::temp_dir().join(format!("sonic-train-resume-{}", std::process::id()));
-    let mut straight = Trainer::new(&cfg).unwrap();
-    for _ in 0..4 {
-        straight.update().unwrap();
-    }
-    let mut first = Trainer::new(&cfg).unwrap();
+/// Runs `cfg` for 4 updates straight, and for 2, saved to `dir`, resumed and 2 more: the two
+/// must be equal bit for bit. Returns the straight run's rows and trainer; `dir` keeps the
+/// checkpoint after 2 updates.
+fn resume_after_two_updates_equals_four(
+    cfg: &TrainConfig,
+    dir: &std::path::Path,
+) -> (Vec<sonic_train::trainer::CurveRow>, Trainer) {
+    let mut straight = Trainer::new(cfg).unwrap();
+    let rows = (0..4).map(|_| straight.update().unwrap()).collect();
+    let mut first = Trainer::new(cfg).unwrap();
     for _ in 0..2 {
         first.update().unwrap();
     }
-    first.save(&dir).unwrap();
+    first.save(dir).unwrap();
     drop(first);
-    let mut resumed = Trainer::resume(&dir).unwrap();
+    let mut resumed = Trainer::resume(dir).unwrap();
     assert_eq!(resumed.updates_done(), 2);
     for _ in 0..2 {
         resumed.update().unwrap();
@@ -158,6 +159,13 @@ fn resume_equals_uninterrupted() {
     assert_eq!(resumed.cost_params(), straight.cost_params());
     assert_eq!(resumed.lambda(), straight.lambda());
     assert_eq!(resumed.steps_done(), straight.steps_done());
+    (rows, straight)
+}
+
+#[test]
+fn resume_equals_uninterrupted() {
+    let dir = std::env::temp_dir().join(format!("sonic-train-resume-{}", std::process::id()));
+    resume_after_two_updates_equals_four(&tiny(), &dir);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
@@ -175,10 +183,10 @@ fn a_run_hands_over_from_imitation_once_and_a_resume_across_the_handover_equals_
         ..ImitationConfig::default()
     };
     let dir = std::env::temp_dir().join(format!("sonic-train-handover-{}", std::process::id()));
-    let adam_steps = |t: &Trainer| -> u64 {
-        t.save(&dir).unwrap();
+    // The actor-critic's Adam steps, as the checkpoint in `dir` records them. (Not parsed as a
+    // toml::Table: the RNG states hold integers above i64's range.)
+    let adam_steps = || -> u64 {
         let text = std::fs::read_to_string(dir.join("checkpoint.toml")).unwrap();
-        // (Not parsed as a toml::Table: the RNG states hold integers above i64's range.)
         let line = text
             .lines()
             .find(|l| l.starts_with("ac_adam_t = "))
@@ -186,27 +194,13 @@ fn a_run_hands_over_from_imitation_once_and_a_resume_across_the_handover_equals_
         line["ac_adam_t = ".len()..].parse().unwrap()
     };
     let per_update = (cfg.ppo.epochs * cfg.ppo.minibatches) as u64;
-    let mut straight = Trainer::new(&cfg).unwrap();
-    let mut rows = Vec::new();
-    for _ in 0..4 {
-        rows.push(straight.update().unwrap());
-    }
+    let (rows, straight) = resume_after_two_updates_equals_four(&cfg, &dir);
+    assert_eq!(adam_steps(), 2 * per_update);
     assert!(rows[..2].iter().all(|r| r.imitation_loss > 0.0));
     assert!(rows[2..].iter().all(|r| r.imitation_loss == 0.0));
     // The actor-critic's Adam restarted at the handover: two updates of steps since.
-    assert_eq!(adam_steps(&straight), 2 * per_update);
-    let mut first = Trainer::new(&cfg).unwrap();
-    for _ in 0..2 {
-        first.update().unwrap();
-    }
-    assert_eq!(adam_steps(&first), 2 * per_update);
-    let mut resumed = Trainer::resume(&dir).unwrap();
-    for _ in 0..2 {
-        resumed.update().unwrap();
-    }
-    assert_eq!(resumed.actor_params(), straight.actor_params());
-    assert_eq!(resumed.cost_params(), straight.cost_params());
-    assert_eq!(resumed.lambda(), straight.lambda());
+    straight.save(&dir).unwrap();
+    assert_eq!(adam_steps(), 2 * per_update);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
