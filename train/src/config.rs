@@ -243,6 +243,10 @@ pub struct ImitationConfig {
     pub handover_steps: u64,
     /// Imitation weight after the handover.
     pub handover_coef: f64,
+    /// Environment steps after which the imitation weight is 0 (0: never; a multiple of the
+    /// steps per update after the handover): PPO-Lagrangian alone from there on, with the
+    /// optimisers and the learning rate going on as they were.
+    pub release_steps: u64,
 }
 
 impl Default for ImitationConfig {
@@ -256,6 +260,7 @@ impl Default for ImitationConfig {
             second_choice_steps: 0.0,
             handover_steps: 0,
             handover_coef: 0.0,
+            release_steps: 0,
         }
     }
 }
@@ -263,7 +268,7 @@ impl Default for ImitationConfig {
 impl ImitationConfig {
     /// The weight of the imitation loss after `steps` environment steps (0 without an expert).
     pub fn weight(&self, steps: u64) -> f64 {
-        if self.expert == Expert::None {
+        if self.expert == Expert::None || (self.release_steps > 0 && steps >= self.release_steps) {
             0.0
         } else if self.handover_steps > 0 && steps >= self.handover_steps {
             self.handover_coef
@@ -477,17 +482,22 @@ impl TrainConfig {
                 return Err(bad(field, v, format!("a finite number in [{lo}, {hi}]")));
             }
         }
-        let h = self.imitation.handover_steps;
         let per = self.steps_per_update();
-        if h > 0 && (!h.is_multiple_of(per) || h >= self.total_steps) {
-            return Err(bad(
-                "imitation.handover_steps",
-                h,
-                format!(
-                    "0 or a multiple of the {per} steps per update below total_steps {}",
-                    self.total_steps
-                ),
-            ));
+        let (h, r) = (self.imitation.handover_steps, self.imitation.release_steps);
+        for (field, v, after) in [
+            ("imitation.handover_steps", h, 0),
+            ("imitation.release_steps", r, h),
+        ] {
+            if v > 0 && (!v.is_multiple_of(per) || v <= after || v >= self.total_steps) {
+                return Err(bad(
+                    field,
+                    v,
+                    format!(
+                        "0 or a multiple of the {per} steps per update in ({after}, total_steps {})",
+                        self.total_steps
+                    ),
+                ));
+            }
         }
         if self.lagrange.window == 0 {
             return Err(bad("lagrange.window", 0, "at least 1"));
@@ -541,7 +551,7 @@ mod tests {
     }
 
     #[test]
-    fn at_the_handover_the_imitation_weight_and_the_learning_rate_schedule_change() {
+    fn the_handover_and_the_release_change_the_imitation_weight_and_the_lr_schedule() {
         let mut cfg = TrainConfig::default();
         let per = cfg.steps_per_update();
         cfg.total_steps = 10 * per;
@@ -567,6 +577,18 @@ mod tests {
             assert_eq!(err.field, "imitation.handover_steps", "{err}");
         }
         cfg.imitation.handover_steps = 6 * per;
+        // Released at 8 updates: PPO-Lagrangian alone, the learning rate still held.
+        cfg.imitation.release_steps = 8 * per;
+        cfg.validate().unwrap();
+        assert_eq!(cfg.imitation.weight(8 * per - 1), 10.0);
+        assert_eq!(cfg.imitation.weight(8 * per), 0.0);
+        assert_eq!(cfg.lr_schedule_steps(), 6 * per);
+        for bad_steps in [6 * per, 8 * per + 1, 10 * per] {
+            cfg.imitation.release_steps = bad_steps;
+            let err = cfg.validate().unwrap_err();
+            assert_eq!(err.field, "imitation.release_steps", "{err}");
+        }
+        cfg.imitation.release_steps = 0;
         cfg.imitation.handover_coef = f64::NAN;
         assert_eq!(cfg.validate().unwrap_err().field, "imitation.handover_coef");
     }

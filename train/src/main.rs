@@ -159,7 +159,7 @@ fn main() -> anyhow::Result<()> {
                 let mut t = Trainer::resume(&out)
                     .with_context(|| format!("resuming from {}", out.display()))?;
                 if let Some(s) = steps {
-                    t.set_total_steps(s);
+                    t.set_total_steps(s)?;
                 }
                 eprintln!(
                     "resumed at update {} ({} steps)",

@@ -382,9 +382,33 @@ impl Trainer {
         self.learner = learner;
     }
 
-    /// Changes the run's length (a resumed run may be extended).
-    pub fn set_total_steps(&mut self, steps: u64) {
-        self.cfg.total_steps = steps;
+    /// Changes the run's length (a resumed run may be extended). The export averages the run's
+    /// last `average_updates` updates: sums gathered for the old end are dropped when none of the
+    /// updates done falls in the new window (the run then exports what an uninterrupted run of
+    /// the new length does, where the learning rate does not depend on the length: after a
+    /// handover, or constant), and a length whose window would mix the two is refused.
+    pub fn set_total_steps(&mut self, steps: u64) -> Result<(), TrainError> {
+        let window_start =
+            |cfg: &TrainConfig| cfg.num_updates().saturating_sub(cfg.average_updates);
+        let mut cfg = self.cfg.clone();
+        cfg.total_steps = steps;
+        cfg.validate()?;
+        if self.average.1 > 0 && window_start(&cfg) != window_start(&self.cfg) {
+            if window_start(&cfg) < self.update {
+                return Err(ConfigError {
+                    field: "total_steps",
+                    value: steps.to_string(),
+                    expected: format!(
+                        "a length whose last {} updates all come after update {} (or the run's own {})",
+                        cfg.average_updates, self.update, self.cfg.total_steps
+                    ),
+                }
+                .into());
+            }
+            self.average = (Vec::new(), 0);
+        }
+        self.cfg = cfg;
+        Ok(())
     }
 
     /// Updates done.

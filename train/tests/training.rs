@@ -170,7 +170,7 @@ fn resume_equals_uninterrupted() {
 }
 
 #[test]
-fn a_run_hands_over_from_imitation_once_and_a_resume_across_the_handover_equals_uninterrupted() {
+fn a_run_hands_over_from_imitation_once_releases_it_and_a_resume_across_equals_uninterrupted() {
     let mut cfg = tiny();
     let per = cfg.steps_per_update();
     cfg.total_steps = 4 * per;
@@ -179,7 +179,8 @@ fn a_run_hands_over_from_imitation_once_and_a_resume_across_the_handover_equals_
         coef: 10.0,
         decay_steps: u64::MAX,
         handover_steps: 2 * per,
-        handover_coef: 0.0,
+        handover_coef: 1.0,
+        release_steps: 3 * per,
         ..ImitationConfig::default()
     };
     let dir = std::env::temp_dir().join(format!("sonic-train-handover-{}", std::process::id()));
@@ -196,19 +197,22 @@ fn a_run_hands_over_from_imitation_once_and_a_resume_across_the_handover_equals_
     let per_update = (cfg.ppo.epochs * cfg.ppo.minibatches) as u64;
     let (rows, straight) = resume_after_two_updates_equals_four(&cfg, &dir);
     assert_eq!(adam_steps(), 2 * per_update);
-    assert!(rows[..2].iter().all(|r| r.imitation_loss > 0.0));
-    assert!(rows[2..].iter().all(|r| r.imitation_loss == 0.0));
-    // The actor-critic's Adam restarted at the handover: two updates of steps since.
+    assert!(rows[..3].iter().all(|r| r.imitation_loss > 0.0));
+    assert_eq!(rows[3].imitation_loss, 0.0);
+    // The actor-critic's Adam restarted at the handover, not at the release: two updates of
+    // steps since.
     straight.save(&dir).unwrap();
     assert_eq!(adam_steps(), 2 * per_update);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
 #[test]
-fn the_exported_policy_averages_the_last_updates_and_a_resume_keeps_the_sums() {
+fn the_exported_policy_averages_the_last_updates_across_a_resume_and_an_extension() {
     let mut cfg = tiny();
     cfg.total_steps = 4 * cfg.steps_per_update();
     cfg.average_updates = 2;
+    // A constant learning rate, so that an extended run can equal a longer one.
+    cfg.ppo.lr_final = None;
     let mut t = Trainer::new(&cfg).unwrap();
     let mut after = Vec::new();
     for _ in 0..4 {
@@ -243,6 +247,24 @@ fn the_exported_policy_averages_the_last_updates_and_a_resume_keeps_the_sums() {
     let mut resumed = Trainer::resume(&dir).unwrap();
     resumed.update().unwrap();
     assert_eq!(flat(&resumed.policy_net()), exported);
+    // Extended by two updates after its end, the run exports what a straight run of six does;
+    // by one, its window would hold an update of the old one and the new length is refused.
+    let per = cfg.steps_per_update();
+    resumed.save(&dir).unwrap();
+    let mut extended = Trainer::resume(&dir).unwrap();
+    let err = extended.set_total_steps(5 * per).unwrap_err().to_string();
+    assert!(err.contains("total_steps"), "{err}");
+    extended.set_total_steps(6 * per).unwrap();
+    let mut six = cfg.clone();
+    six.total_steps = 6 * per;
+    let mut straight = Trainer::new(&six).unwrap();
+    for _ in 0..6 {
+        straight.update().unwrap();
+    }
+    for _ in 0..2 {
+        extended.update().unwrap();
+    }
+    assert_eq!(flat(&extended.policy_net()), flat(&straight.policy_net()));
     let _ = std::fs::remove_dir_all(&dir);
 }
 
