@@ -678,11 +678,11 @@ mod tests {
             cv.imitation.handover_steps,
             TrainConfig::default().total_steps
         );
-        // The exported average is of updates after the handover.
-        let after = (cv.total_steps - cv.imitation.handover_steps) / cv.steps_per_update();
+        // The exported average is of updates after the release, which follows the handover.
+        let after = (cv.total_steps - cv.imitation.release_steps) / cv.steps_per_update();
         assert!(
-            cv.average_updates <= after,
-            "{after} updates after the handover"
+            cv.imitation.release_steps > cv.imitation.handover_steps && cv.average_updates <= after,
+            "{after} updates after the release"
         );
         // train/gst.toml is laid over it: the same recipe with the learned predictor.
         let gst = std::fs::read_to_string(dir.join("gst.toml")).unwrap();
