@@ -20,7 +20,11 @@ pub struct ConfigError {
     pub expected: String,
 }
 
-fn bad(field: &'static str, value: impl ToString, expected: impl Into<String>) -> ConfigError {
+pub(crate) fn bad(
+    field: &'static str,
+    value: impl ToString,
+    expected: impl Into<String>,
+) -> ConfigError {
     ConfigError {
         field,
         value: value.to_string(),
@@ -416,6 +420,12 @@ impl TrainConfig {
     /// Number of updates for `total_steps`.
     pub fn num_updates(&self) -> u64 {
         self.total_steps / self.steps_per_update().max(1)
+    }
+
+    /// The update after which the exported weight average begins: it sums the updates after this
+    /// one, the run's last `average_updates`.
+    pub fn average_start(&self) -> u64 {
+        self.num_updates().saturating_sub(self.average_updates)
     }
 
     /// Checks every field; the error names the first bad one.

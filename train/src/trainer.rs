@@ -26,7 +26,7 @@ use sonic_sim::policy::RobotPolicy;
 use sonic_sim::sonic_env::{EnvError, SonicEnv};
 use sonic_sim::world::{Event, World};
 
-use crate::config::{ConfigError, TrainConfig, Variant};
+use crate::config::{ConfigError, TrainConfig, Variant, bad};
 use crate::fastnet::{self, CpuClock};
 use crate::learn::{self, Learner, LossCoefs, MiniBatch};
 use crate::net::{self, ActorCritic, CostCritic};
@@ -388,21 +388,19 @@ impl Trainer {
     /// the new length does, where the learning rate does not depend on the length: after a
     /// handover, or constant), and a length whose window would mix the two is refused.
     pub fn set_total_steps(&mut self, steps: u64) -> Result<(), TrainError> {
-        let window_start =
-            |cfg: &TrainConfig| cfg.num_updates().saturating_sub(cfg.average_updates);
         let mut cfg = self.cfg.clone();
         cfg.total_steps = steps;
         cfg.validate()?;
-        if self.average.1 > 0 && window_start(&cfg) != window_start(&self.cfg) {
-            if window_start(&cfg) < self.update {
-                return Err(ConfigError {
-                    field: "total_steps",
-                    value: steps.to_string(),
-                    expected: format!(
+        if self.average.1 > 0 && cfg.average_start() != self.cfg.average_start() {
+            if cfg.average_start() < self.update {
+                return Err(bad(
+                    "total_steps",
+                    steps,
+                    format!(
                         "a length whose last {} updates all come after update {} (or the run's own {})",
                         cfg.average_updates, self.update, self.cfg.total_steps
                     ),
-                }
+                )
                 .into());
             }
             self.average = (Vec::new(), 0);
@@ -553,7 +551,7 @@ impl Trainer {
         let learn_cpu_s = fastnet::cpu_seconds(CpuClock::Process) - cpu_learn;
         self.update += 1;
         self.steps += n as u64;
-        if self.update + self.cfg.average_updates > self.cfg.num_updates() {
+        if self.update > self.cfg.average_start() {
             let (sums, count) = &mut self.average;
             if *count == 0 {
                 *sums = self.ac_params.clone();
