@@ -99,6 +99,10 @@ pub struct Evaluation {
     pub policy: String,
     /// The world evaluated in.
     pub world: WorldConfig,
+    /// The first test seed (0 for the test protocol; another range, such as 100.., is a validation
+    /// set to choose between policies on without touching the test episodes).
+    #[serde(default)]
+    pub first_seed: u32,
     /// Test seeds.
     pub seeds: u32,
     /// Episodes per seed.
@@ -113,17 +117,18 @@ pub struct Evaluation {
     pub episodes: Vec<EpisodeMetrics>,
 }
 
-/// Evaluates the policies made by `make_policy` on `seeds` x `episodes` episodes, in parallel on
-/// rayon's pool; `progress` is called once per finished episode.
+/// Evaluates the policies made by `make_policy` on `episodes` episodes of each of `seeds` test seeds
+/// from `first_seed` on, in parallel on rayon's pool; `progress` is called once per finished episode.
 pub fn evaluate(
     cfg: &WorldConfig,
     make_policy: &(dyn Fn() -> Box<dyn RobotPolicy> + Sync),
+    first_seed: u32,
     seeds: u32,
     episodes: u32,
     progress: &(dyn Fn() + Sync),
 ) -> Result<Evaluation, ConfigError> {
     let template = World::new(cfg)?;
-    let jobs: Vec<(u32, u32)> = (0..seeds)
+    let jobs: Vec<(u32, u32)> = (first_seed..first_seed + seeds)
         .flat_map(|s| (0..episodes).map(move |e| (s, e)))
         .collect();
     let results: Vec<EpisodeMetrics> = jobs
@@ -146,6 +151,7 @@ pub fn evaluate(
     Ok(Evaluation {
         policy,
         world: cfg.clone(),
+        first_seed,
         seeds,
         episodes_per_seed: episodes,
         per_seed,

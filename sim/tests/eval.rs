@@ -13,7 +13,7 @@ fn eval_json(cfg: &WorldConfig, threads: usize) -> String {
         .build()
         .unwrap();
     let make = || Box::new(OrcaRobot::default()) as Box<dyn RobotPolicy>;
-    let eval = pool.install(|| evaluate(cfg, &make, 2, 6, &|| {}).unwrap());
+    let eval = pool.install(|| evaluate(cfg, &make, 0, 2, 6, &|| {}).unwrap());
     serde_json::to_string(&eval).unwrap()
 }
 
@@ -32,6 +32,23 @@ fn same_seeds_give_identical_json_for_any_thread_count() {
             "{scenario:?}: 1 and 3 threads differ"
         );
     }
+}
+
+#[test]
+fn a_later_first_seed_draws_that_seeds_episodes_and_no_earlier_ones() {
+    let cfg = WorldConfig::default();
+    let make = || Box::new(OrcaRobot::default()) as Box<dyn RobotPolicy>;
+    let both = evaluate(&cfg, &make, 0, 2, 4, &|| {}).unwrap();
+    let second = evaluate(&cfg, &make, 1, 1, 4, &|| {}).unwrap();
+    assert_eq!(second.first_seed, 1);
+    let seeds = |e: &sonic_sim::eval::Evaluation| -> Vec<u64> {
+        e.episodes.iter().map(|m| m.seed).collect()
+    };
+    assert_eq!(seeds(&second), seeds(&both)[4..]);
+    assert_eq!(
+        serde_json::to_string(&second.episodes).unwrap(),
+        serde_json::to_string(&both.episodes[4..]).unwrap()
+    );
 }
 
 fn sonic_eval(args: &[&str]) -> (i32, String, String) {
@@ -54,7 +71,7 @@ fn bad_arguments_exit_2_with_one_line_naming_the_field() {
     std::fs::write(&bad_radius, "[robot]\nradius_m = -0.3\n").unwrap();
     let unknown_field = dir.join("unknown.toml");
     std::fs::write(&unknown_field, "speed_of_light = 3\n").unwrap();
-    let cases: [(&[&str], &str); 7] = [
+    let cases: [(&[&str], &str); 8] = [
         (&["--scenario", "moon"], "scenario"),
         (&["--policy", "teleport"], "policy"),
         (&["--humans", "500"], "humans.count"),
@@ -68,6 +85,7 @@ fn bad_arguments_exit_2_with_one_line_naming_the_field() {
             "speed_of_light",
         ),
         (&["--render", "first", "x.png"], "render EPISODE"),
+        (&["--first-seed", "4294967295"], "first-seed"),
     ];
     for (args, field) in cases {
         let (code, _, stderr) = sonic_eval(args);

@@ -36,6 +36,11 @@ struct Args {
     /// Number of test seeds.
     #[arg(long, default_value_t = 5)]
     seeds: u32,
+    /// The first test seed. The test protocol is seeds 0-4; choose between policies on another
+    /// range (validation: 100, whose episodes no test seed shares) and report the chosen one's test
+    /// rows.
+    #[arg(long, default_value_t = 0)]
+    first_seed: u32,
     /// Episodes per test seed.
     #[arg(long, default_value_t = 250)]
     episodes: u32,
@@ -150,6 +155,18 @@ fn run(args: &Args) -> anyhow::Result<()> {
         )
         .into());
     }
+    if args.first_seed.checked_add(args.seeds).is_none() {
+        return Err(ConfigError::new(
+            "first-seed",
+            args.first_seed,
+            format!(
+                "at most {} with {} seeds",
+                u32::MAX - args.seeds,
+                args.seeds
+            ),
+        )
+        .into());
+    }
     if let Some(threads) = args.threads {
         if threads == 0 {
             return Err(ConfigError::new("threads", 0, "at least 1").into());
@@ -179,9 +196,14 @@ fn run(args: &Args) -> anyhow::Result<()> {
         "{elapsed_precise} [{bar:40}] {pos}/{len} episodes ({per_sec}, eta {eta})",
     )?);
     let started = Instant::now();
-    let eval = evaluate(&cfg, &make_policy, args.seeds, args.episodes, &|| {
-        bar.inc(1)
-    })?;
+    let eval = evaluate(
+        &cfg,
+        &make_policy,
+        args.first_seed,
+        args.seeds,
+        args.episodes,
+        &|| bar.inc(1),
+    )?;
     let elapsed = started.elapsed().as_secs_f64();
     bar.finish_and_clear();
     let scenario = if cfg.visible_robot {
