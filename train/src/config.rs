@@ -251,6 +251,9 @@ pub struct ImitationConfig {
     /// steps per update after the handover): PPO-Lagrangian alone from there on, with the
     /// optimisers and the learning rate going on as they were.
     pub release_steps: u64,
+    /// PPO epochs per update from `release_steps` on (0: `ppo.epochs`). PPO-Lagrangian's steps
+    /// are smaller with fewer.
+    pub release_epochs: usize,
 }
 
 impl Default for ImitationConfig {
@@ -265,6 +268,7 @@ impl Default for ImitationConfig {
             handover_steps: 0,
             handover_coef: 0.0,
             release_steps: 0,
+            release_epochs: 0,
         }
     }
 }
@@ -417,6 +421,16 @@ impl TrainConfig {
         }
     }
 
+    /// PPO epochs of the update that starts after `steps` environment steps.
+    pub fn epochs_at(&self, steps: u64) -> usize {
+        let im = &self.imitation;
+        if im.release_steps > 0 && steps >= im.release_steps && im.release_epochs > 0 {
+            im.release_epochs
+        } else {
+            self.ppo.epochs
+        }
+    }
+
     /// Number of updates for `total_steps`.
     pub fn num_updates(&self) -> u64 {
         self.total_steps / self.steps_per_update().max(1)
@@ -509,6 +523,13 @@ impl TrainConfig {
                 ));
             }
         }
+        if self.imitation.release_epochs > 0 && self.imitation.release_steps == 0 {
+            return Err(bad(
+                "imitation.release_epochs",
+                self.imitation.release_epochs,
+                "0 without a release (imitation.release_steps = 0)",
+            ));
+        }
         if self.lagrange.window == 0 {
             return Err(bad("lagrange.window", 0, "at least 1"));
         }
@@ -593,12 +614,23 @@ mod tests {
         assert_eq!(cfg.imitation.weight(8 * per - 1), 10.0);
         assert_eq!(cfg.imitation.weight(8 * per), 0.0);
         assert_eq!(cfg.lr_schedule_steps(), 6 * per);
+        // And with fewer PPO epochs from there on.
+        assert_eq!(cfg.epochs_at(8 * per), cfg.ppo.epochs);
+        cfg.imitation.release_epochs = 4;
+        cfg.validate().unwrap();
+        assert_eq!(cfg.epochs_at(8 * per - 1), cfg.ppo.epochs);
+        assert_eq!(cfg.epochs_at(8 * per), 4);
         for bad_steps in [6 * per, 8 * per + 1, 10 * per] {
             cfg.imitation.release_steps = bad_steps;
             let err = cfg.validate().unwrap_err();
             assert_eq!(err.field, "imitation.release_steps", "{err}");
         }
         cfg.imitation.release_steps = 0;
+        assert_eq!(
+            cfg.validate().unwrap_err().field,
+            "imitation.release_epochs"
+        );
+        cfg.imitation.release_epochs = 0;
         cfg.imitation.handover_coef = f64::NAN;
         assert_eq!(cfg.validate().unwrap_err().field, "imitation.handover_coef");
     }

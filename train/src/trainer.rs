@@ -546,7 +546,9 @@ impl Trainer {
             .zip(&adv_c)
             .map(|(&r, &c)| ppo::combined_advantage(r, c, lambda))
             .collect();
-        let (losses, first_epoch, last_epoch) = self.ppo_epochs(&rollout, &adv, &ret_r, &ret_c)?;
+        let epochs = self.cfg.epochs_at(self.steps);
+        let (losses, first_epoch, last_epoch) =
+            self.ppo_epochs(epochs, &rollout, &adv, &ret_r, &ret_c)?;
         let learn_s = t_learn.elapsed().as_secs_f64();
         let learn_cpu_s = fastnet::cpu_seconds(CpuClock::Process) - cpu_learn;
         self.update += 1;
@@ -573,7 +575,7 @@ impl Trainer {
         row.last_epoch = [last_epoch[0], last_epoch[1], last_epoch[2]];
         row.imitation_fit = [first_epoch[3], last_epoch[3]];
         row.learn_cpu_s = learn_cpu_s;
-        row.learn_gflop = self.cfg.ppo.epochs as f64
+        row.learn_gflop = epochs as f64
             * fastnet::learn_flops(&self.cfg.net, &rollout.obs, self.learner == Learner::Burn)
             / 1e9;
         self.curves.push(row.clone());
@@ -760,11 +762,12 @@ impl Trainer {
         Ok((ro, last_obs, sim_s, act_s))
     }
 
-    /// The PPO epochs (F.2 step 5). Returns mean [policy loss, value loss, cost value loss,
+    /// `epochs` PPO epochs (F.2 step 5). Returns mean [policy loss, value loss, cost value loss,
     /// grad norm, approx KL, imitation loss], and the first and last epochs' mean [policy, value,
     /// cost value, imitation] loss.
     fn ppo_epochs(
         &mut self,
+        epochs: usize,
         ro: &Rollout,
         adv: &[f64],
         ret_r: &[f64],
@@ -791,8 +794,8 @@ impl Trainer {
         self.ac_adam.lr = p.lr_at(self.steps, self.cfg.lr_schedule_steps());
         let mut count = 0.0f64;
         let mut order: Vec<usize> = (0..e).collect();
-        let mut epoch_means = Vec::with_capacity(p.epochs);
-        for _ in 0..p.epochs {
+        let mut epoch_means = Vec::with_capacity(epochs);
+        for _ in 0..epochs {
             let mut epoch = [0.0f64; 4];
             order.shuffle(&mut self.rng);
             for mb in order.chunks(per) {

@@ -181,6 +181,7 @@ fn a_run_hands_over_from_imitation_once_releases_it_and_a_resume_across_equals_u
         handover_steps: 2 * per,
         handover_coef: 1.0,
         release_steps: 3 * per,
+        release_epochs: 1,
         ..ImitationConfig::default()
     };
     let dir = std::env::temp_dir().join(format!("sonic-train-handover-{}", std::process::id()));
@@ -195,14 +196,17 @@ fn a_run_hands_over_from_imitation_once_releases_it_and_a_resume_across_equals_u
         line["ac_adam_t = ".len()..].parse().unwrap()
     };
     let per_update = (cfg.ppo.epochs * cfg.ppo.minibatches) as u64;
+    // The release's update runs one epoch.
+    let released = cfg.ppo.minibatches as u64;
+    assert!(cfg.ppo.epochs > 1);
     let (rows, straight) = resume_after_two_updates_equals_four(&cfg, &dir);
     assert_eq!(adam_steps(), 2 * per_update);
     assert!(rows[..3].iter().all(|r| r.imitation_loss > 0.0));
     assert_eq!(rows[3].imitation_loss, 0.0);
     // The actor-critic's Adam restarted at the handover, not at the release: two updates of
-    // steps since.
+    // steps since, the second one epoch's.
     straight.save(&dir).unwrap();
-    assert_eq!(adam_steps(), 2 * per_update);
+    assert_eq!(adam_steps(), per_update + released);
     let _ = std::fs::remove_dir_all(&dir);
 }
 
