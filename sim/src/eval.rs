@@ -127,8 +127,15 @@ pub fn evaluate(
     episodes: u32,
     progress: &(dyn Fn() + Sync),
 ) -> Result<Evaluation, ConfigError> {
+    let last = first_seed.checked_add(seeds).ok_or_else(|| {
+        ConfigError::new(
+            "first-seed",
+            first_seed,
+            format!("at most {} with {seeds} seeds", u32::MAX - seeds),
+        )
+    })?;
     let template = World::new(cfg)?;
-    let jobs: Vec<(u32, u32)> = (first_seed..first_seed + seeds)
+    let jobs: Vec<(u32, u32)> = (first_seed..last)
         .flat_map(|s| (0..episodes).map(move |e| (s, e)))
         .collect();
     let results: Vec<EpisodeMetrics> = jobs

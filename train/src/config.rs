@@ -276,7 +276,7 @@ impl Default for ImitationConfig {
 impl ImitationConfig {
     /// The weight of the imitation loss after `steps` environment steps (0 without an expert).
     pub fn weight(&self, steps: u64) -> f64 {
-        if self.expert == Expert::None || (self.release_steps > 0 && steps >= self.release_steps) {
+        if self.expert == Expert::None || self.released(steps) {
             0.0
         } else if self.handover_steps > 0 && steps >= self.handover_steps {
             self.handover_coef
@@ -285,6 +285,11 @@ impl ImitationConfig {
         } else {
             self.coef * (1.0 - steps as f64 / self.decay_steps as f64)
         }
+    }
+
+    /// Whether the run has been released to PPO-Lagrangian alone after `steps` environment steps.
+    pub fn released(&self, steps: u64) -> bool {
+        self.release_steps > 0 && steps >= self.release_steps
     }
 
     /// The weight of one state's imitation term, the nearest visible person `surface_m` away.
@@ -424,7 +429,7 @@ impl TrainConfig {
     /// PPO epochs of the update that starts after `steps` environment steps.
     pub fn epochs_at(&self, steps: u64) -> usize {
         let im = &self.imitation;
-        if im.release_steps > 0 && steps >= im.release_steps && im.release_epochs > 0 {
+        if im.released(steps) && im.release_epochs > 0 {
             im.release_epochs
         } else {
             self.ppo.epochs

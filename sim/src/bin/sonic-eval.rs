@@ -155,18 +155,6 @@ fn run(args: &Args) -> anyhow::Result<()> {
         )
         .into());
     }
-    if args.first_seed.checked_add(args.seeds).is_none() {
-        return Err(ConfigError::new(
-            "first-seed",
-            args.first_seed,
-            format!(
-                "at most {} with {} seeds",
-                u32::MAX - args.seeds,
-                args.seeds
-            ),
-        )
-        .into());
-    }
     if let Some(threads) = args.threads {
         if threads == 0 {
             return Err(ConfigError::new("threads", 0, "at least 1").into());
