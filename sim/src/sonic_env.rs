@@ -127,6 +127,13 @@ impl GroundTruthPerception {
         self.dtaci.reset(seed);
     }
 
+    /// Replaces the intrusion cost's settings, from the next perceived state on.
+    pub fn set_cost(&mut self, config: &CostConfig) -> Result<(), EnvError> {
+        self.cost = IntrusionCost::new(config)?;
+        self.config.cost = *config;
+        Ok(())
+    }
+
     /// The predictor's identity ([`PredictorStage::id`]).
     pub fn predictor_id(&self) -> &str {
         self.predictor.id()
@@ -253,6 +260,11 @@ impl SonicEnv {
             cost: self.perception.cost(),
             done: out.event.is_terminal(),
         })
+    }
+
+    /// Replaces the intrusion cost's settings, from the next step on.
+    pub fn set_cost(&mut self, config: &CostConfig) -> Result<(), EnvError> {
+        self.perception.set_cost(config)
     }
 
     /// The observation of the current state.

@@ -2,6 +2,7 @@
 //! in [`TrainConfig::paper`] and the defaults tuned for 2 CPU cores in [`TrainConfig::default`].
 
 use serde::{Deserialize, Serialize};
+use sonic_models::cost::CostConfig;
 use sonic_sim::oracle::OracleRobot;
 use sonic_sim::policy::{OrcaRobot, RobotPolicy};
 use sonic_sim::sonic_env::SonicEnvConfig;
@@ -254,6 +255,13 @@ pub struct ImitationConfig {
     /// PPO epochs per update from `release_steps` on (0: `ppo.epochs`). PPO-Lagrangian's steps
     /// are smaller with fewer.
     pub release_epochs: usize,
+    /// Predicted steps the intrusion cost considers from `release_steps` on (absent: the env's
+    /// `perception.cost.considered_steps` throughout).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub release_cost_steps: Option<usize>,
+    /// Seed of the training episodes that start from `release_steps` on (absent: `seed`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub release_seed: Option<u64>,
 }
 
 impl Default for ImitationConfig {
@@ -269,6 +277,8 @@ impl Default for ImitationConfig {
             handover_coef: 0.0,
             release_steps: 0,
             release_epochs: 0,
+            release_cost_steps: None,
+            release_seed: None,
         }
     }
 }
@@ -426,6 +436,26 @@ impl TrainConfig {
         }
     }
 
+    /// Seed of the training episodes that start in the update that starts after `steps`
+    /// environment steps ([`crate::trainer::training_seed`]).
+    pub fn seed_at(&self, steps: u64) -> u64 {
+        match self.imitation.release_seed {
+            Some(s) if self.imitation.released(steps) => s,
+            _ => self.seed,
+        }
+    }
+
+    /// The intrusion cost's settings in the update that starts after `steps` environment steps.
+    pub fn cost_at(&self, steps: u64) -> CostConfig {
+        let mut cost = self.env.perception.cost;
+        if let Some(k) = self.imitation.release_cost_steps
+            && self.imitation.released(steps)
+        {
+            cost.considered_steps = k;
+        }
+        cost
+    }
+
     /// PPO epochs of the update that starts after `steps` environment steps.
     pub fn epochs_at(&self, steps: u64) -> usize {
         let im = &self.imitation;
@@ -528,12 +558,34 @@ impl TrainConfig {
                 ));
             }
         }
-        if self.imitation.release_epochs > 0 && self.imitation.release_steps == 0 {
-            return Err(bad(
-                "imitation.release_epochs",
-                self.imitation.release_epochs,
-                "0 without a release (imitation.release_steps = 0)",
-            ));
+        let im = &self.imitation;
+        if im.release_steps == 0 {
+            let set = [
+                (
+                    "imitation.release_epochs",
+                    (im.release_epochs > 0).then(|| im.release_epochs.to_string()),
+                ),
+                (
+                    "imitation.release_cost_steps",
+                    im.release_cost_steps.map(|k| k.to_string()),
+                ),
+                (
+                    "imitation.release_seed",
+                    im.release_seed.map(|s| s.to_string()),
+                ),
+            ];
+            if let Some((field, Some(value))) = set.into_iter().find(|(_, v)| v.is_some()) {
+                return Err(bad(
+                    field,
+                    value,
+                    "0 or absent without a release (imitation.release_steps = 0)",
+                ));
+            }
+        }
+        if let Some(k) = im.release_cost_steps
+            && let Err(e) = self.cost_at(im.release_steps).validate()
+        {
+            return Err(bad("imitation.release_cost_steps", k, e.to_string()));
         }
         if self.lagrange.window == 0 {
             return Err(bad("lagrange.window", 0, "at least 1"));
@@ -625,6 +677,23 @@ mod tests {
         cfg.validate().unwrap();
         assert_eq!(cfg.epochs_at(8 * per - 1), cfg.ppo.epochs);
         assert_eq!(cfg.epochs_at(8 * per), 4);
+        // And with the intrusion cost looking further ahead from there on.
+        let steps = cfg.env.perception.cost.considered_steps;
+        assert_eq!(cfg.cost_at(8 * per).considered_steps, steps);
+        cfg.imitation.release_cost_steps = Some(5);
+        cfg.validate().unwrap();
+        assert_eq!(cfg.cost_at(8 * per - 1).considered_steps, steps);
+        assert_eq!(cfg.cost_at(8 * per).considered_steps, 5);
+        cfg.imitation.release_cost_steps = Some(6);
+        let err = cfg.validate().unwrap_err();
+        assert_eq!(err.field, "imitation.release_cost_steps", "{err}");
+        cfg.imitation.release_cost_steps = Some(5);
+        // And with training episodes drawn from another seed from there on.
+        assert_eq!(cfg.seed_at(8 * per), cfg.seed);
+        cfg.imitation.release_seed = Some(1);
+        cfg.validate().unwrap();
+        assert_eq!(cfg.seed_at(8 * per - 1), cfg.seed);
+        assert_eq!(cfg.seed_at(8 * per), 1);
         for bad_steps in [6 * per, 8 * per + 1, 10 * per] {
             cfg.imitation.release_steps = bad_steps;
             let err = cfg.validate().unwrap_err();
@@ -636,6 +705,13 @@ mod tests {
             "imitation.release_epochs"
         );
         cfg.imitation.release_epochs = 0;
+        assert_eq!(
+            cfg.validate().unwrap_err().field,
+            "imitation.release_cost_steps"
+        );
+        cfg.imitation.release_cost_steps = None;
+        assert_eq!(cfg.validate().unwrap_err().field, "imitation.release_seed");
+        cfg.imitation.release_seed = None;
         cfg.imitation.handover_coef = f64::NAN;
         assert_eq!(cfg.validate().unwrap_err().field, "imitation.handover_coef");
     }

@@ -343,7 +343,7 @@ impl Trainer {
                     },
                     rng,
                 };
-                start_episode(&mut slot, &cfg, i)?;
+                start_episode(&mut slot, &cfg, i, cfg.seed)?;
                 Ok(slot)
             })
             .collect::<Result<_, TrainError>>()?;
@@ -483,6 +483,10 @@ impl Trainer {
     /// One update: a rollout of `rollout_len` steps in every env, then lambda, then the PPO epochs.
     pub fn update(&mut self) -> Result<CurveRow, TrainError> {
         let t_start = Instant::now();
+        let cost = self.cfg.cost_at(self.steps);
+        for slot in &mut self.slots {
+            slot.env.set_cost(&cost)?;
+        }
         let (rollout, last_obs, sim_s, act_s) = self.rollout()?;
         let t_learn = Instant::now();
         let cpu_learn = fastnet::cpu_seconds(CpuClock::Process);
@@ -705,6 +709,7 @@ impl Trainer {
         let (mut sim_s, mut act_s) = (0.0, 0.0);
         let cfg = self.cfg.clone();
         let label = cfg.imitation.weight(self.steps) > 0.0;
+        let seed = cfg.seed_at(self.steps);
         for _ in 0..t_len {
             let t0 = Instant::now();
             let obs: Vec<[f32; OBS_LEN]> = self
@@ -729,7 +734,7 @@ impl Trainer {
                     slot.state
                         .hidden
                         .copy_from_slice(&h_next[i * g..(i + 1) * g]);
-                    step_slot(slot, &cfg, i, means[i], std, label)
+                    step_slot(slot, &cfg, i, means[i], std, label, seed)
                 })
                 .collect::<Result<_, _>>()?;
             sim_s += t1.elapsed().as_secs_f64();
@@ -1077,13 +1082,15 @@ struct StepResult {
     finished: Option<EpisodeStat>,
 }
 
+/// Starts env `env`'s next episode, drawn from `seed` ([`training_seed`]).
 fn start_episode(
     slot: &mut Slot,
     cfg: &TrainConfig,
     env: usize,
+    seed: u64,
 ) -> Result<(), sonic_models::Error> {
     let k = slot.state.episodes_started;
-    slot.state.episode_seed = training_seed(cfg.seed, cfg.ppo.num_envs, env, k);
+    slot.state.episode_seed = training_seed(seed, cfg.ppo.num_envs, env, k);
     slot.state.episodes_started += 1;
     slot.state.actions.clear();
     slot.state.reward = 0.0;
@@ -1118,6 +1125,7 @@ fn step_slot(
     mean: [f64; 2],
     std: f64,
     label: bool,
+    seed: u64,
 ) -> Result<StepResult, sonic_models::Error> {
     let noise: [f64; 2] = [
         StandardNormal.sample(&mut slot.rng),
@@ -1171,7 +1179,7 @@ fn step_slot(
         }
     });
     if finished.is_some() {
-        start_episode(slot, cfg, env)?;
+        start_episode(slot, cfg, env, seed)?;
     }
     Ok(StepResult {
         action,

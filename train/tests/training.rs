@@ -211,6 +211,39 @@ fn a_run_hands_over_from_imitation_once_releases_it_and_a_resume_across_equals_u
 }
 
 #[test]
+fn the_release_can_charge_intrusions_further_ahead_and_draw_its_own_episodes() {
+    let mut base = tiny();
+    let per = base.steps_per_update();
+    base.total_steps = 4 * per;
+    base.imitation.release_steps = per;
+    let run = |cfg: &TrainConfig| -> Vec<Vec<f32>> {
+        let mut t = Trainer::new(cfg).unwrap();
+        (0..4)
+            .map(|_| {
+                t.update().unwrap();
+                t.actor_params().concat()
+            })
+            .collect()
+    };
+    let plain = run(&base);
+    assert_eq!(base.env.perception.cost.considered_steps, 2);
+    let mut further = base.clone();
+    further.imitation.release_cost_steps = Some(5);
+    let mut other = base.clone();
+    other.imitation.release_seed = Some(base.seed + 1);
+    let mut same = base.clone();
+    same.imitation.release_seed = Some(base.seed);
+    // The first update is before the release: the same episodes and costs, the same weights.
+    // After it, the costs look 5 steps ahead, or new episodes come from the release's seed.
+    for cfg in [&further, &other] {
+        let after = run(cfg);
+        assert_eq!(after[0], plain[0]);
+        assert_ne!(after[3], plain[3]);
+    }
+    assert_eq!(run(&same), plain);
+}
+
+#[test]
 fn the_exported_policy_averages_the_last_updates_across_a_resume_and_an_extension() {
     let mut cfg = tiny();
     cfg.total_steps = 4 * cfg.steps_per_update();
