@@ -158,11 +158,16 @@ fn stages(c: &mut Criterion) {
 }
 
 /// `TICKS` ticks of every walker as a reported track, advancing `walkers` by one tick before each.
+/// Exact states (as the simulator's), so that the learned predictor also inverts every move.
 fn track_frames(walkers: &mut sonic_models::synthetic::Walkers) -> Vec<TrackSet> {
     (0..TICKS)
-        .map(|_| {
+        .map(|k| {
             walkers.advance(common::DT_S);
-            let mut t = TrackSet::default();
+            let mut t = TrackSet {
+                stamp_s: k as f64 * common::DT_S,
+                exact: true,
+                ..Default::default()
+            };
             walkers.tracks(&mut t);
             t
         })

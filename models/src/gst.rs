@@ -3,7 +3,8 @@
 //!
 //! Each person's input is its track's velocity in the last [`HISTORY`] frames (sonic-reference
 //! B.2: 5 observed frames; the tracker's filtered velocity, not differences of its noisy positions;
-//! frames before the first one repeat the first velocity); the network attends over everyone
+//! frames before the first one repeat the first velocity), and what its moves say about where it
+//! wants to go ([`Intent`], our addition: inverse ORCA); the network attends over everyone
 //! present and returns [`PRED_STEPS`] positions relative to the current one. As in the reference, a
 //! person needs to be seen in this frame and the last one to get a learned prediction. Anybody else
 //! (new, unreported, or beyond the first [`ROWS`] reported tracks) gets the constant-velocity one
@@ -24,12 +25,17 @@ use tract_onnx::prelude::*;
 
 use crate::error::Error;
 use crate::predict::{PRED_STEPS, PersonPrediction, PredictionSet, Predictor, constant_velocity};
+use crate::rvo::{Agent, Disc, Rvo};
 use crate::track::{MAX_TRACKS, TrackSet};
 
 /// Frames of history per person (sonic-reference B.2: obs_seq_len 5).
 pub const HISTORY: usize = 5;
-/// Input values per person: its velocity in each history frame, x then y, oldest first.
-pub const FEATURES: usize = 2 * HISTORY;
+/// Input values per person: 1 for exact states ([`TrackSet::exact`]) or 0, [`Intent::features`],
+/// then its velocity in each history frame, x then y, oldest first. All but the first are x, y
+/// pairs.
+pub const FEATURES: usize = 1 + INTENT_FEATURES + 2 * HISTORY;
+/// Values of [`Intent::features`].
+pub const INTENT_FEATURES: usize = 4;
 /// People per forward pass (the policy's observation has as many rows).
 pub const ROWS: usize = 20;
 /// Output values per person.
@@ -44,7 +50,7 @@ const VEL_SCALE: f32 = 0.5;
 /// `sonic.kind` of a predictor file.
 pub const MODEL_KIND: &str = "gst-predictor";
 /// Version of the input features; a file written for another is refused.
-pub const FEATURES_VERSION: u32 = 2;
+pub const FEATURES_VERSION: u32 = 3;
 
 /// Metadata keys of a predictor file.
 pub mod keys {
@@ -56,6 +62,94 @@ pub mod keys {
     pub const FEATURES_VERSION: &str = "sonic.features_version";
 }
 
+/// The humans' ORCA as [`Intent`] assumes it: CrowdNav's (sonic-reference A.9) time horizon, s.
+pub const HUMAN_TIME_HORIZON_S: f64 = 5.0;
+/// What CrowdNav adds to every radius it gives RVO2 (0.01 m + 0.15 m safety space), m.
+pub const HUMAN_RADIUS_PADDING_M: f64 = 0.16;
+/// The neighbour distance assumed (the upper end of the simulator's range), m.
+pub const HUMAN_NEIGHBOR_DIST_M: f64 = 10.0;
+/// The speed of a human's preferred velocity (CrowdNav: 1 m/s beyond 1 m from its goal).
+pub const HUMAN_PREF_SPEED_MPS: f64 = 1.0;
+
+/// What a person's moves say about its preferred velocity, if it walks by ORCA: each move is
+/// inverted ([`Rvo::preferred_arc`], against the others' states before the move, at the fastest
+/// speed the track has shown as its maximum speed). A move pins the preferred velocity down while
+/// at most one constraint binds it; otherwise it leaves an arc of directions, which is intersected
+/// with the arc so far (a new one replaces it when they are disjoint: the goal changed). A move
+/// that says nothing keeps the arc.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct Intent {
+    /// The preferred velocity, when this frame's move pinned it down.
+    pub exact: Option<Vector2<f64>>,
+    /// Heading and half-width (rad) of the directions consistent with the moves so far; `None`
+    /// until a move said something.
+    pub arc: Option<(f64, f64)>,
+}
+
+impl Intent {
+    /// The network's input: the exact preferred velocity (or zeros), then the arc's heading at the
+    /// preferred speed times the cosine of its half-width (zeros when exact, unknown, or wider
+    /// than a right angle).
+    pub fn features(&self) -> [f32; INTENT_FEATURES] {
+        match (self.exact, self.arc) {
+            (Some(v), _) => [v.x as f32, v.y as f32, 0.0, 0.0],
+            (None, Some((heading, half))) => {
+                let k = HUMAN_PREF_SPEED_MPS * half.cos().max(0.0);
+                [
+                    0.0,
+                    0.0,
+                    (k * heading.cos()) as f32,
+                    (k * heading.sin()) as f32,
+                ]
+            }
+            (None, None) => [0.0; INTENT_FEATURES],
+        }
+    }
+
+    /// The intent after a move that gave `arc` ([`Rvo::preferred_arc`]).
+    fn after(self, arc: Option<[Vector2<f64>; 2]>) -> Self {
+        let heading = |v: Vector2<f64>| v.y.atan2(v.x);
+        let Some([a, b]) = arc else {
+            return Self {
+                exact: None,
+                ..self
+            };
+        };
+        if a == b {
+            return Self {
+                exact: Some(a),
+                arc: Some((heading(a), 0.0)),
+            };
+        }
+        let half = 0.5 * wrap(heading(b) - heading(a));
+        let new = (wrap(heading(a) + half), half.abs());
+        let arc = match self.arc {
+            None => new,
+            Some(old) => {
+                // Both arcs about the old heading; keep their overlap.
+                let d = wrap(new.0 - old.0);
+                let lo = (-old.1).max(d - new.1);
+                let hi = old.1.min(d + new.1);
+                if lo <= hi {
+                    (wrap(old.0 + 0.5 * (lo + hi)), 0.5 * (hi - lo))
+                } else {
+                    new
+                }
+            }
+        };
+        Self {
+            exact: None,
+            arc: Some(arc),
+        }
+    }
+}
+
+/// `angle` in [-pi, pi).
+fn wrap(angle: f64) -> f64 {
+    use std::f64::consts::{PI, TAU};
+    (angle + PI).rem_euclid(TAU) - PI
+}
+
 /// One person's recent states.
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
 pub struct History {
@@ -63,10 +157,19 @@ pub struct History {
     pub id: u64,
     /// Current position.
     pub pos: Vector2<f64>,
+    /// The track's radius.
+    pub radius_m: f64,
     /// The track's velocity in each frame, newest first; frames before the first one repeat it.
     pub vel: [Vector2<f64>; HISTORY],
     /// Consecutive frames seen, at most [`HISTORY`].
     pub frames: usize,
+    /// The fastest the track has moved since its history began, m/s.
+    pub top_speed_mps: f64,
+    /// Whether its states are exact ([`TrackSet::exact`]).
+    pub exact: bool,
+    /// What its moves say about where it is going; inferred from exact states only, as a
+    /// tracker's estimates are too rough for the inversion.
+    pub intent: Intent,
 }
 
 impl History {
@@ -75,14 +178,24 @@ impl History {
         self.frames >= 2
     }
 
-    /// The network's input for this person: its velocities, oldest first.
+    /// The network's input for this person (see [`FEATURES`]).
     pub fn features(&self) -> [f32; FEATURES] {
         let mut f = [0.0; FEATURES];
+        f[0] = f32::from(u8::from(self.exact));
+        f[1..=INTENT_FEATURES].copy_from_slice(&self.intent.features());
         for (k, v) in self.vel.iter().rev().enumerate() {
-            f[2 * k] = v.x as f32;
-            f[2 * k + 1] = v.y as f32;
+            f[1 + INTENT_FEATURES + 2 * k] = v.x as f32;
+            f[2 + INTENT_FEATURES + 2 * k] = v.y as f32;
         }
         f
+    }
+
+    fn disc(&self) -> Disc {
+        Disc {
+            pos: self.pos,
+            vel: self.vel[0],
+            radius_m: self.radius_m + HUMAN_RADIUS_PADDING_M,
+        }
     }
 }
 
@@ -92,6 +205,8 @@ impl History {
 pub struct Histories {
     now: heapless::Vec<History, MAX_TRACKS>,
     before: heapless::Vec<History, MAX_TRACKS>,
+    stamp_s: f64,
+    rvo: Rvo,
 }
 
 impl Histories {
@@ -105,23 +220,51 @@ impl Histories {
     pub fn update(&mut self, tracks: &TrackSet) {
         std::mem::swap(&mut self.now, &mut self.before);
         self.now.clear();
+        let dt_s = tracks.stamp_s - self.stamp_s;
+        self.stamp_s = tracks.stamp_s;
         for t in tracks.tracks.iter().filter(|t| t.reported) {
+            let speed = t.vel.norm();
             let h = match self.before.iter().find(|h| h.id == t.id) {
                 Some(old) => {
                     let mut vel = [t.vel; HISTORY];
                     vel[1..].copy_from_slice(&old.vel[..HISTORY - 1]);
+                    let top_speed_mps = old.top_speed_mps.max(speed);
+                    let agent = Agent {
+                        disc: old.disc(),
+                        pref_vel: Vector2::zeros(),
+                        max_speed_mps: top_speed_mps,
+                        neighbor_dist_m: HUMAN_NEIGHBOR_DIST_M,
+                        time_horizon_s: HUMAN_TIME_HORIZON_S,
+                    };
+                    let others = self
+                        .before
+                        .iter()
+                        .filter(|o| o.id != t.id && o.pos != old.pos)
+                        .map(History::disc);
+                    let arc = (tracks.exact && dt_s > 0.0).then(|| {
+                        self.rvo
+                            .preferred_arc(&agent, others, dt_s, t.vel, HUMAN_PREF_SPEED_MPS)
+                    });
                     History {
                         id: t.id,
                         pos: t.pos,
+                        radius_m: t.radius_m,
                         vel,
                         frames: (old.frames + 1).min(HISTORY),
+                        top_speed_mps,
+                        exact: tracks.exact,
+                        intent: old.intent.after(arc.flatten()),
                     }
                 }
                 None => History {
                     id: t.id,
                     pos: t.pos,
+                    radius_m: t.radius_m,
                     vel: [t.vel; HISTORY],
                     frames: 1,
+                    top_speed_mps: speed,
+                    exact: tracks.exact,
+                    intent: Intent::default(),
                 },
             };
             let _ = self.now.push(h);
@@ -418,8 +561,11 @@ mod tests {
         assert_eq!(h.rows()[0].frames, 1);
         assert!(!h.rows()[0].valid());
         // Frames before the first repeat its velocity; oldest first.
-        let first: Vec<f32> = (0..FEATURES).map(|i| [0.5, 1.0][i % 2]).collect();
-        assert_eq!(h.rows()[0].features().to_vec(), first);
+        let first: Vec<f32> = (0..2 * HISTORY).map(|i| [0.5, 1.0][i % 2]).collect();
+        assert_eq!(
+            h.rows()[0].features()[1 + INTENT_FEATURES..].to_vec(),
+            first
+        );
         h.update(&frame(&[(1, 2.0), (2, 3.0)]));
         let one = h.rows()[0];
         assert!(one.valid() && !h.rows()[1].valid());
@@ -429,14 +575,120 @@ mod tests {
             h.update(&frame(&[(1, k as f64)]));
         }
         assert_eq!(h.rows()[0].frames, HISTORY);
-        let full: Vec<f32> = (0..FEATURES)
+        let full: Vec<f32> = (0..2 * HISTORY)
             .map(|i| [(i / 2) as f32, 1.0][i % 2])
             .collect();
-        assert_eq!(h.rows()[0].features().to_vec(), full);
+        assert_eq!(h.rows()[0].features()[1 + INTENT_FEATURES..].to_vec(), full);
         // Person 1 is missing for one frame: it starts again from one frame.
         h.update(&frame(&[(2, 3.0)]));
         h.update(&frame(&[(1, 3.0)]));
         assert_eq!(h.rows()[0].frames, 1);
+    }
+
+    /// One walker at `vel` per frame, 0.25 s apart, alone or beside a standing person at `(x, y)`.
+    fn walk(vels: &[Vector2<f64>], other: Option<Vector2<f64>>) -> Histories {
+        let mut h = Histories::default();
+        let mut pos = Vector2::zeros();
+        for (k, &vel) in vels.iter().enumerate() {
+            let mut t = TrackSet {
+                stamp_s: 0.25 * k as f64,
+                exact: true,
+                ..Default::default()
+            };
+            pos += vel * 0.25;
+            for (id, pos, vel) in [(1, pos, vel)]
+                .into_iter()
+                .chain(other.map(|p| (2, p, Vector2::zeros())))
+            {
+                let track = Track {
+                    id,
+                    pos,
+                    vel,
+                    radius_m: 0.3,
+                    reported: true,
+                    ..Default::default()
+                };
+                t.tracks.push(track).unwrap();
+            }
+            h.update(&t);
+        }
+        h
+    }
+
+    #[test]
+    fn a_free_walk_shows_the_intent_and_a_new_track_none() {
+        let v = Vector2::new(0.6, 0.8);
+        let h = walk(&[v], None);
+        assert_eq!(h.rows()[0].intent, Intent::default());
+        assert_eq!(
+            h.rows()[0].features()[..=INTENT_FEATURES],
+            [1.0, 0.0, 0.0, 0.0, 0.0]
+        );
+        let h = walk(&[v, v], None);
+        assert_eq!(h.rows()[0].intent.exact, Some(v));
+        assert_eq!(
+            h.rows()[0].features()[..=INTENT_FEATURES],
+            [1.0, 0.6, 0.8, 0.0, 0.0]
+        );
+    }
+
+    #[test]
+    fn arcs_narrow_and_a_disjoint_one_replaces_them() {
+        let unit = |a: f64| Vector2::new(a.cos(), a.sin());
+        let i = Intent::default().after(Some([unit(0.0), unit(1.0)]));
+        assert_eq!(i.exact, None);
+        let (heading, half) = i.arc.unwrap();
+        assert!((heading - 0.5).abs() < 1e-12 && (half - 0.5).abs() < 1e-12);
+        let i = i.after(Some([unit(0.6), unit(1.6)]));
+        let (heading, half) = i.arc.unwrap();
+        assert!((heading - 0.8).abs() < 1e-12 && (half - 0.2).abs() < 1e-12);
+        // A move that says nothing keeps the arc; a disjoint arc replaces it.
+        assert_eq!(i.after(None).arc, i.arc);
+        let (heading, half) = i.after(Some([unit(-2.0), unit(-1.0)])).arc.unwrap();
+        assert!((heading + 1.5).abs() < 1e-12 && (half - 0.5).abs() < 1e-12);
+        // The features: the heading at the preferred speed, shrunk by the arc's width.
+        let f = i.features();
+        assert_eq!(f[..2], [0.0, 0.0]);
+        let k = 0.2f64.cos();
+        assert!((f64::from(f[2]) - k * 0.8f64.cos()).abs() < 1e-6);
+        assert!((f64::from(f[3]) - k * 0.8f64.sin()).abs() < 1e-6);
+    }
+
+    #[test]
+    fn a_walk_slowed_by_someone_in_the_way_is_inverted() {
+        // Walking along x towards a person standing ahead: ORCA turns the walker aside, and the
+        // inverse recovers the straight-ahead preferred velocity from the turned move.
+        let mut rvo = Rvo::new();
+        let person = Vector2::new(2.0, 0.1);
+        // The walker's first frame, as `walk` places it.
+        let start = Disc {
+            pos: Vector2::new(0.25, 0.0),
+            vel: Vector2::new(1.0, 0.0),
+            radius_m: 0.3 + HUMAN_RADIUS_PADDING_M,
+        };
+        let agent = Agent {
+            disc: start,
+            pref_vel: Vector2::new(1.0, 0.0),
+            max_speed_mps: 1.0,
+            neighbor_dist_m: HUMAN_NEIGHBOR_DIST_M,
+            time_horizon_s: HUMAN_TIME_HORIZON_S,
+        };
+        let other = Disc {
+            pos: person,
+            vel: Vector2::zeros(),
+            radius_m: 0.3 + HUMAN_RADIUS_PADDING_M,
+        };
+        let turned = rvo.new_velocity(&agent, [other], 0.25);
+        assert!(
+            turned.y.abs() > 0.05,
+            "ORCA should turn the walker: {turned}"
+        );
+        let h = walk(&[Vector2::new(1.0, 0.0), turned], Some(person));
+        let p = h.rows()[0]
+            .intent
+            .exact
+            .expect("one constraint binds: exact");
+        assert!((p - Vector2::new(1.0, 0.0)).norm() < 1e-3, "{p}");
     }
 
     #[test]

@@ -19,6 +19,7 @@ pub mod observation;
 pub mod pipeline;
 pub mod policy;
 pub mod predict;
+pub mod rvo;
 pub mod scan;
 pub mod synthetic;
 pub mod track;

@@ -208,6 +208,8 @@ pub struct TrackSet {
     pub stamp_s: f64,
     /// The live tracks, in order of birth.
     pub tracks: heapless::Vec<Track, MAX_TRACKS>,
+    /// Whether the states are exact (the simulator's own), not a tracker's estimates.
+    pub exact: bool,
 }
 
 /// One constant-velocity Kalman filter and its SORT bookkeeping.
@@ -361,6 +363,7 @@ impl Tracker {
             }
         }
         out.stamp_s = stamp;
+        out.exact = false;
         out.tracks.clear();
         for t in &self.filters {
             // Detections / frames since birth, each frame counted once (H.3 fixed).

@@ -157,11 +157,16 @@ fn the_learned_predictor_allocates_only_inside_tract() {
     let mut gst = GstPredictor::load(&model, 0.25).unwrap();
     let mut rng = ChaCha8Rng::seed_from_u64(9);
     let mut walkers = Walkers::new(20, 5.0, &mut rng);
-    let mut tracks = TrackSet::default();
+    // Exact states, so that every move is also inverted (the intent).
+    let mut tracks = TrackSet {
+        exact: true,
+        ..Default::default()
+    };
     let mut out = PredictionSet::default();
     let frame = |walkers: &mut Walkers, tracks: &mut TrackSet| {
         walkers.advance(0.25);
         walkers.tracks(tracks);
+        tracks.stamp_s += 0.25;
     };
     for _ in 0..10 {
         frame(&mut walkers, &mut tracks);

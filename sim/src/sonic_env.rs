@@ -90,6 +90,7 @@ pub struct GroundTruthPerception {
 /// (new on respawn), measured and reported while within sensor range.
 pub fn true_tracks(world: &World, out: &mut TrackSet) {
     out.stamp_s = world.time_s();
+    out.exact = true;
     out.tracks.clear();
     for h in world.humans() {
         let _ = out.tracks.push(Track {

@@ -116,7 +116,7 @@ pub enum Source {
     /// The tracks of the simulated LiDAR's scans, through the daemon's detector and tracker
     /// ([`Sensing`]): the histories `sonicd` keeps.
     Tracks,
-    /// Both, each episode once from each.
+    /// Both: each episode from the true states, and every `--tracks-every`-th also from tracks.
     Both,
 }
 
@@ -294,7 +294,8 @@ fn file_err(path: &Path, e: impl std::fmt::Display) -> GstError {
     }
 }
 
-const MAGIC: &[u8; 8] = b"SONICGS1";
+/// A data file's first bytes; the last digit is [`FEATURES_VERSION`].
+const MAGIC: &[u8; 8] = b"SONICGS3";
 
 /// Writes `scenes` (only the rows in use) to `path`.
 pub fn write_scenes(scenes: &[Scene], path: &Path) -> Result<(), GstError> {
@@ -337,7 +338,12 @@ pub fn read_scenes(path: &Path) -> Result<Vec<Scene>, GstError> {
     let mut magic = [0u8; 8];
     take(&mut magic)?;
     if &magic != MAGIC {
-        return Err(file_err(path, "not a sonic-train gst-data file"));
+        return Err(file_err(
+            path,
+            format!(
+                "not a sonic-train gst-data file of features version {FEATURES_VERSION} (write it again with gst-data)"
+            ),
+        ));
     }
     let mut n8 = [0u8; 8];
     take(&mut n8)?;
@@ -383,8 +389,12 @@ pub fn write_data_set(
     world: &WorldConfig,
     episodes: [u64; 3],
     source: Source,
+    tracks_every: u64,
     dir: &Path,
 ) -> Result<[usize; 3], GstError> {
+    if tracks_every == 0 {
+        return Err(file_err(dir, "tracks_every is 0: need 1 or more"));
+    }
     std::fs::create_dir_all(dir).map_err(|e| file_err(dir, e))?;
     let mut sensing = Sensing::new()?;
     let mut counts = [0; 3];
@@ -397,6 +407,9 @@ pub fn write_data_set(
         let mut scenes: Vec<Scene> = Vec::new();
         for k in 0..n {
             for &tracks in source.tracks() {
+                if source == Source::Both && tracks && k % tracks_every != 0 {
+                    continue;
+                }
                 let sensing = if tracks { Some(&mut sensing) } else { None };
                 scenes.extend(episode_scenes(&mut w, split.seed(k), world.dt_s, sensing)?);
             }
@@ -627,7 +640,11 @@ pub fn augmented(scene: &Scene, angle: f64, speed: f64) -> Scene {
     };
     let k = speed as f32;
     let mut out = scene.clone();
-    out.inputs.hist.iter_mut().for_each(|h| transform(h, k));
+    // The first value is the source flag; the rest are vectors.
+    out.inputs
+        .hist
+        .iter_mut()
+        .for_each(|h| transform(&mut h[1..], k));
     out.inputs.pos.iter_mut().for_each(|p| transform(p, 1.0));
     out.target.iter_mut().for_each(|t| transform(t, k));
     out
@@ -999,6 +1016,25 @@ mod tests {
         }
     }
 
+    #[test]
+    fn every_nth_episode_is_also_taken_from_tracks() {
+        let dir = std::env::temp_dir().join(format!("sonic-gst-{}-every", std::process::id()));
+        let world = WorldConfig::default();
+        let count = |source, every| write_data_set(&world, [3, 0, 0], source, every, &dir).unwrap();
+        let truth = count(Source::Truth, 1)[0];
+        let tracks = count(Source::Tracks, 1)[0];
+        let both = count(Source::Both, 1)[0];
+        assert_eq!(both, truth + tracks);
+        // Episodes 0 and 2 of 3 from tracks as well; the truth's scenes are all there.
+        let some = count(Source::Both, 2)[0];
+        assert!(some > truth && some < both, "{truth} {some} {both}");
+        let scenes = read_scenes(&dir.join(Split::Train.file())).unwrap();
+        let exact = scenes.iter().filter(|s| s.inputs.hist[0][0] == 1.0).count();
+        assert_eq!(exact, truth);
+        assert!(write_data_set(&world, [1, 0, 0], Source::Both, 0, &dir).is_err());
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
     /// A network whose every weight is drawn at random (no near-zero last layer).
     fn random_net(dev: &Device) -> GstNet {
         let mut rng = ChaCha8Rng::seed_from_u64(7);
@@ -1098,10 +1134,15 @@ mod tests {
         assert!((norm(&r.target[0][8..]) - norm(&s[3].target[0][..2])).abs() > 0.0);
         let fast = augmented(&s[3], 1.1, 1.5);
         assert!((norm(&fast.target[0][8..]) - 1.5 * norm(&r.target[0][8..])).abs() < 1e-5);
+        let last = FEATURES - 2;
         assert!(
-            (norm(&fast.inputs.hist[0][8..]) - 1.5 * norm(&r.inputs.hist[0][8..])).abs() < 1e-5
+            (norm(&fast.inputs.hist[0][last..]) - 1.5 * norm(&r.inputs.hist[0][last..])).abs()
+                < 1e-5
         );
         assert_eq!(norm(&fast.inputs.pos[0]), norm(&r.inputs.pos[0]));
+        // The source flag (true states here) is neither turned nor scaled.
+        assert_eq!(s[3].inputs.hist[0][0], 1.0);
+        assert_eq!(fast.inputs.hist[0][0], 1.0);
     }
 
     #[test]

@@ -96,6 +96,9 @@ enum Command {
         /// Where the histories come from: the true states, the simulated LiDAR's tracks, or both.
         #[arg(long, value_enum, default_value = "truth")]
         source: gst::Source,
+        /// With `--source both`: every N-th episode of each split also from tracks (1: all).
+        #[arg(long, default_value_t = 1)]
+        tracks_every: u64,
     },
     /// Train (or continue) the learned predictor in OUT on the data set in DATA: checkpoint.json
     /// after every epoch, curves.png, gst.onnx (the best validation epoch) and metrics.json (test
@@ -210,10 +213,11 @@ fn main() -> anyhow::Result<()> {
             out,
             episodes,
             source,
+            tracks_every,
         } => {
             let world = sonic_sim::world::WorldConfig::default();
             let started = Instant::now();
-            let n = gst::write_data_set(&world, episodes, source, &out)?;
+            let n = gst::write_data_set(&world, episodes, source, tracks_every, &out)?;
             println!(
                 "wrote {}: {} / {} / {} scenes (train / validation / test) in {:.1} s",
                 out.display(),
