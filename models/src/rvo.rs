@@ -192,7 +192,8 @@ impl Rvo {
     /// arc's ends, counterclockwise (equal when the answer is one point), or `None` when the answer
     /// says nothing: the constraints were infeasible (RVO2's third program chose), they bind from
     /// every side, or `chosen` is faster than `pref_speed_mps` while one binds (then each ray from
-    /// it meets the circle of that speed twice). A constraint binds when `chosen` lies within [`BINDING_MPS`] of its boundary.
+    /// it meets the circle of that speed twice). A constraint binds when `chosen` lies within
+    /// [`BINDING_MPS`] of its boundary.
     pub fn preferred_arc(
         &mut self,
         agent: &Agent,

@@ -296,6 +296,7 @@ fn file_err(path: &Path, e: impl std::fmt::Display) -> GstError {
 
 /// A data file's first bytes; the last digit is [`FEATURES_VERSION`].
 const MAGIC: &[u8; 8] = b"SONICGS3";
+const _: () = assert!(MAGIC[7] == b'0' + FEATURES_VERSION as u8);
 
 /// Writes `scenes` (only the rows in use) to `path`.
 pub fn write_scenes(scenes: &[Scene], path: &Path) -> Result<(), GstError> {
