@@ -216,3 +216,26 @@ fn sonicd_replay_refuses_a_damaged_log_with_one_line() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The logs on which the fuzzer made the mcap crate panic (`daemon/fuzz/regressions`): the
+/// library and `sonicd replay` refuse each in one line that names the file.
+#[test]
+fn the_fuzzers_reproducers_are_refused() {
+    let dir = temp_dir("corrupt-regressions");
+    let found: Vec<PathBuf> =
+        std::fs::read_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("fuzz/regressions"))
+            .unwrap()
+            .map(|e| e.unwrap().path())
+            .collect();
+    assert!(found.len() >= 2, "{found:?}");
+    for path in found {
+        let name = path.file_name().unwrap().to_str().unwrap().to_owned();
+        let e = read_all(&path, &dir.join("copy.mcap")).unwrap_err();
+        assert!(e.contains(&name), "{e}");
+        let (code, stderr) = replay(&path);
+        assert_eq!(code, Some(2), "{name}: {stderr}");
+        assert_eq!(stderr.lines().count(), 1, "{name}: {stderr}");
+        assert!(stderr.contains(&name), "{name}: {stderr}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -4,10 +4,13 @@
 // ends a read, so its size costs nothing on the path of the messages.
 #![allow(clippy::result_large_err)]
 
+use std::cell::Cell;
 use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::{self, BufReader, Read};
+use std::panic::{self, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
+use std::sync::Once;
 
 use mcap::McapError;
 use mcap::io::MessageReader;
@@ -36,6 +39,15 @@ pub enum ReadError {
         path: PathBuf,
         /// The cause.
         source: McapError,
+    },
+    /// A record the mcap crate panicked on (its 0.26 readers index out of bounds on some damaged
+    /// records, such as an attachment shorter than its header).
+    #[error("{}: damaged record, the mcap reader gave up: {detail}", path.display())]
+    Damaged {
+        /// The file.
+        path: PathBuf,
+        /// The reader's panic message.
+        detail: String,
     },
 
     /// A raw channel whose schema is another layout than this build's.
@@ -79,6 +91,39 @@ fn one_line(e: &McapError) -> String {
         .filter(|l| !l.is_empty() && !l.contains("Backtrace"))
         .collect();
     words.join("; ")
+}
+
+thread_local! {
+    /// Whether this thread is inside [`guarded`], whose panics are errors, not crashes.
+    static GUARDED: Cell<bool> = const { Cell::new(false) };
+}
+
+/// Runs one call into the mcap crate on the file `path`, a panic of the crate becoming
+/// [`ReadError::Damaged`]: `sonicd replay` of a damaged log then refuses in one line instead of
+/// aborting with a backtrace (the fuzzer's reproducers are in `daemon/fuzz/regressions`). The
+/// panic hook stays silent for these panics only.
+fn guarded<T>(path: &Path, call: impl FnOnce() -> T) -> Result<T, ReadError> {
+    static QUIET_HOOK: Once = Once::new();
+    QUIET_HOOK.call_once(|| {
+        let previous = panic::take_hook();
+        panic::set_hook(Box::new(move |info| {
+            if !GUARDED.get() {
+                previous(info);
+            }
+        }));
+    });
+    GUARDED.set(true);
+    let result = panic::catch_unwind(AssertUnwindSafe(call));
+    GUARDED.set(false);
+    result.map_err(|payload| ReadError::Damaged {
+        path: path.to_path_buf(),
+        detail: payload
+            .downcast_ref::<String>()
+            .map(String::as_str)
+            .or_else(|| payload.downcast_ref::<&str>().copied())
+            .unwrap_or("panic")
+            .to_owned(),
+    })
 }
 
 /// Longest record, and largest decompressed chunk, accepted: the mcap crate allocates what a
@@ -159,7 +204,14 @@ impl Iterator for LogReader {
 
     fn next(&mut self) -> Option<Self::Item> {
         while !self.done {
-            let msg = match self.inner.next()? {
+            let next = match guarded(&self.path, || self.inner.next()) {
+                Ok(next) => next?,
+                Err(e) => {
+                    self.done = true;
+                    return Some(Err(e));
+                }
+            };
+            let msg = match next {
                 Ok(msg) => msg,
                 Err(McapError::UnexpectedEof) => {
                     self.done = true;
@@ -224,7 +276,7 @@ pub fn read_metadata(
         source,
     })?;
     let mut reader = LinearReader::new_with_options(checked().with_emit_chunks(true));
-    while let Some(event) = reader.next_event() {
+    while let Some(event) = guarded(path, || reader.next_event())? {
         match event {
             Ok(LinearReadEvent::ReadRequest(need)) => {
                 let read = loop {
@@ -241,7 +293,7 @@ pub fn read_metadata(
                 reader.notify_read(read);
             }
             Ok(LinearReadEvent::Record { opcode, data }) => {
-                match mcap::parse_record(opcode, data).map_err(mcap_err)? {
+                match guarded(path, || mcap::parse_record(opcode, data))?.map_err(mcap_err)? {
                     mcap::records::Record::Metadata(m) if m.name == name => {
                         return Ok(Some(m.metadata));
                     }
@@ -331,7 +383,8 @@ pub fn recover(src: impl AsRef<Path>, dst: impl AsRef<Path>) -> Result<Recovered
         messages: 0,
         truncated: false,
     };
-    for msg in messages(src)? {
+    let mut messages = messages(src)?;
+    while let Some(msg) = guarded(src, || messages.next())? {
         match msg {
             Ok(msg) => {
                 writer.write(&msg).map_err(write_err("writing a message"))?;
