@@ -28,18 +28,32 @@ fn min_per_tick(batches: usize, mut run: impl FnMut()) -> f64 {
 
 fn main() {
     // DtACI: 20 people measured every tick, all 5 horizons scored.
+    // Also with the population prior and the issued thresholds scored.
     let frames = common::prediction_frames(&mut common::walkers());
-    let mut dtaci = DtAci::new(&DtAciConfig::default()).expect("default config is valid");
-    let mut radii = RadiusSet::default();
-    let dtaci_s = min_per_tick(200, || {
-        for f in &frames {
-            dtaci.step(black_box(f), &mut radii);
-        }
-    });
-    println!(
-        "dtaci_20_people_5_horizons: {:.2} us per tick (min of 200 batches)",
-        dtaci_s * 1e6
-    );
+    let variants = [
+        ("", DtAciConfig::default()),
+        (
+            ", population prior and issued thresholds",
+            DtAciConfig {
+                population_prior: true,
+                score_issued: true,
+                ..DtAciConfig::default()
+            },
+        ),
+    ];
+    for (name, config) in variants {
+        let mut dtaci = DtAci::new(&config).expect("the config is valid");
+        let mut radii = RadiusSet::default();
+        let dtaci_s = min_per_tick(200, || {
+            for f in &frames {
+                dtaci.step(black_box(f), &mut radii);
+            }
+        });
+        println!(
+            "dtaci_20_people_5_horizons{name}: {:.2} us per tick (min of 200 batches)",
+            dtaci_s * 1e6
+        );
+    }
 
     // The chain on 20 walkers and a 360-point scan, restarted at each batch.
     let scans = common::scans();

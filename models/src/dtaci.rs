@@ -13,6 +13,11 @@
 //! (the reference scores against predictions from before the gap). Memory is bounded: per
 //! person, 5 learners and the last 5 predictions (the reference's logs grow forever).
 //!
+//! Two settings beyond the reference, off by default ([`DtAciConfig::population_prior`],
+//! [`DtAciConfig::score_issued`]): a population learner per horizon, learning once per step from
+//! every person's scores, that new people start from; and experts judged by the thresholds they
+//! issued with the prediction being scored.
+//!
 //! Capacity: [`MAX_TRACKS`] people. A person beyond it gets the initial radii q0 and learns
 //! nothing until a slot frees up. The expert draws come from one seeded `ChaCha8Rng`, consumed in
 //! input order, so equal inputs give equal outputs.
@@ -22,7 +27,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
-use crate::config::{ConfigError, check_range};
+use crate::config::{ConfigError, Validate, check_range};
 use crate::error::Error;
 use crate::predict::{PRED_STEPS, PredictionSet};
 use crate::track::MAX_TRACKS;
@@ -46,6 +51,16 @@ pub struct DtAciConfig {
     pub initial_m: [f64; PRED_STEPS],
     /// Seed of the expert-draw RNG.
     pub seed: u64,
+    /// Score each expert's threshold as it was issued with the prediction being scored, instead
+    /// of the threshold in force when the score arrives h steps later (the reference's). The
+    /// radius the policy acts on is the issued one, so this is what its coverage is calibrated
+    /// on; the thresholds still move from where they are now.
+    pub score_issued: bool,
+    /// A person's learner for horizon h starts, at its first score, from a population learner
+    /// fed with every person's scores for h, and issues the population's radius until then
+    /// (instead of starting from `initial_m` and issuing it): a new track, or one an ID switch
+    /// restarted, does not begin from scratch.
+    pub population_prior: bool,
 }
 
 impl Default for DtAciConfig {
@@ -57,13 +72,15 @@ impl Default for DtAciConfig {
             eta: 2.72,
             initial_m: [0.1, 0.2, 0.3, 0.4, 0.5],
             seed: 0,
+            score_issued: false,
+            population_prior: false,
         }
     }
 }
 
-impl DtAciConfig {
+impl Validate for DtAciConfig {
     /// Checks every field; the error names the first bad one.
-    pub fn validate(&self) -> Result<(), ConfigError> {
+    fn validate(&self) -> Result<(), ConfigError> {
         check_range("dtaci.alpha", self.alpha, 1e-6, 1.0 - 1e-6)?;
         const GAMMA_FIELDS: [&str; EXPERTS] =
             ["dtaci.gammas[0]", "dtaci.gammas[1]", "dtaci.gammas[2]"];
@@ -110,6 +127,17 @@ impl Learner {
         }
     }
 
+    /// A learner that has seen nothing, every threshold q0 and the first expert issued (no
+    /// random draw: the population learners of [`DtAci`] start so).
+    fn unscored(q0: f64) -> Self {
+        Self {
+            q: [q0; EXPERTS],
+            w: [1.0; EXPERTS],
+            expert: 0,
+            scored: false,
+        }
+    }
+
     /// The issued radius: q0 until the first score, then the current expert's threshold.
     pub fn predict(&self, q0: f64) -> f64 {
         if self.scored { self.q[self.expert] } else { q0 }
@@ -117,23 +145,32 @@ impl Learner {
 
     /// Update with a realised score s, using the thresholds from before the update.
     pub fn update(&mut self, s: f64, cfg: &DtAciConfig, rng: &mut impl Rng) {
-        if !s.is_finite() {
-            return;
+        self.update_against(s, self.q, cfg, rng);
+    }
+
+    /// Update with a realised score s, judging each expert by `judged[k]`, the threshold it is
+    /// held to (its current one, or the one it issued with the prediction being scored).
+    pub fn update_against(
+        &mut self,
+        s: f64,
+        judged: [f64; EXPERTS],
+        cfg: &DtAciConfig,
+        rng: &mut impl Rng,
+    ) {
+        if s.is_finite() {
+            self.apply(&Judgement::of(s, judged, cfg.alpha), cfg, rng);
         }
+    }
+
+    /// One update from a judgement (of one score, or the mean of a batch): each threshold steps
+    /// by gamma_k (miss_k - alpha), the weights follow the losses, and the next expert is drawn.
+    fn apply(&mut self, j: &Judgement, cfg: &DtAciConfig, rng: &mut impl Rng) {
         let alpha = cfg.alpha;
-        // Pinball loss: l_k = alpha u - min(u, 0), u = s - q_k.
-        let mut loss = [0.0; EXPERTS];
-        for (l, q) in loss.iter_mut().zip(self.q) {
-            let u = s - q;
-            *l = alpha * u - u.min(0.0);
-        }
-        // Threshold update: q_k <- q_k + gamma_k (1 - alpha) if q_k < s, else q_k - gamma_k alpha.
-        for (q, g) in self.q.iter_mut().zip(cfg.gammas) {
-            *q += if *q < s {
-                g * (1.0 - alpha)
-            } else {
-                -g * alpha
-            };
+        let loss = j.loss;
+        // Threshold update: q_k <- q_k + gamma_k (1 - alpha) on a miss, q_k - gamma_k alpha on a
+        // cover (and the mean of those over a batch).
+        for ((q, g), miss) in self.q.iter_mut().zip(cfg.gammas).zip(j.miss) {
+            *q += g * (miss - alpha);
         }
         // Exponential weights: w_bar_k = w_k exp(-eta l_k). Subtracting the smallest loss scales
         // every w_bar_k by the same factor, which the normalisation below removes; it keeps the
@@ -175,6 +212,42 @@ impl Learner {
     }
 }
 
+/// How a score judges each expert: its pinball loss and whether it missed (1) or covered (0);
+/// summed over a batch, then divided by its size.
+#[derive(Clone, Copy, Debug, Default)]
+struct Judgement {
+    loss: [f64; EXPERTS],
+    miss: [f64; EXPERTS],
+}
+
+impl Judgement {
+    /// The judgement of score `s` on thresholds `judged`: pinball loss
+    /// l_k = alpha u - min(u, 0), u = s - q_k, and a miss where q_k < s.
+    fn of(s: f64, judged: [f64; EXPERTS], alpha: f64) -> Self {
+        Self {
+            loss: judged.map(|q| {
+                let u = s - q;
+                alpha * u - u.min(0.0)
+            }),
+            miss: judged.map(|q| if q < s { 1.0 } else { 0.0 }),
+        }
+    }
+
+    fn add(&mut self, other: &Self) {
+        for k in 0..EXPERTS {
+            self.loss[k] += other.loss[k];
+            self.miss[k] += other.miss[k];
+        }
+    }
+
+    fn scaled(&self, by: f64) -> Self {
+        Self {
+            loss: self.loss.map(|l| l * by),
+            miss: self.miss.map(|m| m * by),
+        }
+    }
+}
+
 /// A person's DtACI state: one learner per horizon and the recent predictions to score.
 #[derive(Clone, Copy, Debug)]
 struct PersonState {
@@ -184,6 +257,12 @@ struct PersonState {
     /// PRED_STEPS`; only the last `run` entries are valid.
     history: [[Vector2<f64>; PRED_STEPS]; PRED_STEPS],
     head: usize,
+    /// The experts' thresholds for each horizon as issued with `history[slot]`
+    /// ([`DtAciConfig::score_issued`]).
+    issued: [[[f64; EXPERTS]; PRED_STEPS]; PRED_STEPS],
+    /// The population learners' thresholds as they stood when `history[slot]` was predicted
+    /// ([`DtAciConfig::population_prior`]).
+    population_issued: [[[f64; EXPERTS]; PRED_STEPS]; PRED_STEPS],
     /// Consecutive measured steps whose predictions are in `history` (at most K).
     run: usize,
     seen: bool,
@@ -212,6 +291,9 @@ pub struct DtAci {
     config: DtAciConfig,
     rng: ChaCha8Rng,
     states: heapless::Vec<PersonState, MAX_TRACKS>,
+    /// One learner per horizon fed with every person's scores
+    /// ([`DtAciConfig::population_prior`]).
+    population: [Learner; PRED_STEPS],
 }
 
 impl DtAci {
@@ -222,13 +304,26 @@ impl DtAci {
             config: *config,
             rng: ChaCha8Rng::seed_from_u64(config.seed),
             states: heapless::Vec::new(),
+            population: config.initial_m.map(Learner::unscored),
         })
     }
 
-    /// Drops every person's state (new episode) and reseeds the RNG with `seed`.
+    /// Drops every person's state and the population's (new episode) and reseeds the RNG with
+    /// `seed`.
     pub fn reset(&mut self, seed: u64) {
         self.states.clear();
+        self.population = self.config.initial_m.map(Learner::unscored);
         self.rng = ChaCha8Rng::seed_from_u64(seed);
+    }
+
+    /// The learner whose radius person learner `own` issues for horizon index `h`: its own once
+    /// scored, else the population's with the prior, else its own (which issues q0).
+    fn issuer<'a>(&'a self, own: &'a Learner, h: usize) -> &'a Learner {
+        if !own.scored && self.config.population_prior {
+            &self.population[h]
+        } else {
+            own
+        }
     }
 
     /// The learners of person `id`, if it has state.
@@ -244,6 +339,7 @@ impl DtAci {
             s.seen = false;
         }
         out.people.clear();
+        let mut batch = [(Judgement::default(), 0_usize); PRED_STEPS];
         for (n, p) in predictions.people.iter().enumerate() {
             // The tracker lists tracks in birth order, so a person usually sits at the same index
             // as in the last step: try that slot before searching.
@@ -257,6 +353,8 @@ impl DtAci {
                         id: p.id,
                         learners,
                         history: [[Vector2::zeros(); PRED_STEPS]; PRED_STEPS],
+                        issued: [[[0.0; EXPERTS]; PRED_STEPS]; PRED_STEPS],
+                        population_issued: [[[0.0; EXPERTS]; PRED_STEPS]; PRED_STEPS],
                         head: 0,
                         run: 0,
                         seen: false,
@@ -272,30 +370,63 @@ impl DtAci {
                 });
                 continue;
             };
-            let state = &mut self.states[idx];
-            if state.seen {
+            if self.states[idx].seen {
                 // The same id twice in one input: the first entry decides.
                 continue;
             }
-            state.seen = true;
+            self.states[idx].seen = true;
             let pos_ok = p.pos.x.is_finite() && p.pos.y.is_finite();
             if p.observed && pos_ok {
                 // Score horizon h against the prediction made h steps ago, only if every
                 // step since then was measured (our fix: no score across a visibility gap).
-                for h in 1..=state.run {
+                for h in 1..=self.states[idx].run {
+                    let state = &mut self.states[idx];
                     let slot = (state.head + PRED_STEPS - h) % PRED_STEPS;
                     let score = (p.pos - state.history[slot][h - 1]).norm();
-                    state.learners[h - 1].update(score, &cfg, &mut self.rng);
+                    let own = &mut state.learners[h - 1];
+                    if cfg.population_prior {
+                        if !own.scored {
+                            *own = self.population[h - 1];
+                        }
+                        if score.is_finite() {
+                            let judged = state.population_issued[slot][h - 1];
+                            batch[h - 1].0.add(&Judgement::of(score, judged, cfg.alpha));
+                            batch[h - 1].1 += 1;
+                        }
+                    }
+                    let judged = if cfg.score_issued {
+                        state.issued[slot][h - 1]
+                    } else {
+                        own.q
+                    };
+                    own.update_against(score, judged, &cfg, &mut self.rng);
                 }
+                let state = &self.states[idx];
+                let issued = core::array::from_fn(|h| self.issuer(&state.learners[h], h).q);
+                let state = &mut self.states[idx];
                 state.history[state.head] = p.future;
+                state.issued[state.head] = issued;
+                state.population_issued[state.head] = self.population.map(|l| l.q);
                 state.head = (state.head + 1) % PRED_STEPS;
                 state.run = (state.run + 1).min(PRED_STEPS);
             } else {
                 // A gap: no prediction made before it may be scored after it.
-                state.run = 0;
+                self.states[idx].run = 0;
             }
-            let radii_m = core::array::from_fn(|h| state.learners[h].predict(cfg.initial_m[h]));
+            let state = &self.states[idx];
+            let radii_m = core::array::from_fn(|h| {
+                self.issuer(&state.learners[h], h)
+                    .predict(cfg.initial_m[h])
+            });
             let _ = out.people.push(PersonRadii { id: p.id, radii_m });
+        }
+        // The population learns once per step from the mean of the step's scores, each judged
+        // by the thresholds the population held when its prediction was made: one update per
+        // score would step a whole crowd's worth for a single late judgement.
+        for (learner, (sum, n)) in self.population.iter_mut().zip(&batch) {
+            if *n > 0 {
+                learner.apply(&sum.scaled(1.0 / *n as f64), &cfg, &mut self.rng);
+            }
         }
         // A person absent from this step's input has died: drop its state.
         self.states.retain(|s| s.seen);
@@ -399,6 +530,69 @@ mod tests {
             let c = covered as f64 / n as f64;
             assert!((c - 0.9).abs() < 0.03, "horizon {h}: coverage {c}");
         }
+    }
+
+    /// Decision-time coverage of a stream of short tracks: `PEOPLE` walkers at once, each track
+    /// living `LIFE` steps before a new identity takes its place (a new person or an ID switch),
+    /// the walkers' noise scale jumping from 0.05 to 0.2 m per step halfway. Each radius is
+    /// scored as issued with its prediction, against the position h steps later.
+    fn short_track_coverage(config: DtAciConfig) -> [f64; PRED_STEPS] {
+        const PEOPLE: usize = 5;
+        const LIFE: usize = 12;
+        const STEPS: usize = 6000;
+        let mut d = DtAci::new(&config).unwrap();
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let mut set = PredictionSet::default();
+        let mut out = RadiusSet::default();
+        let vel = Vector2::new(1.0, 0.0);
+        let mut pos = [Vector2::<f64>::zeros(); PEOPLE];
+        let mut issued = Vec::new();
+        for t in 0..STEPS {
+            set.people.clear();
+            for (i, p) in pos.iter().enumerate() {
+                // Staggered lives: walker i's track number changes every LIFE steps.
+                let id = ((t + i * LIFE / PEOPLE) / LIFE * PEOPLE + i) as u64;
+                set.people.push(person(id, *p, vel, true)).unwrap();
+            }
+            d.step(&set, &mut out);
+            issued.push((pos, set.people.clone(), out.people.clone()));
+            let scale = if t < STEPS / 2 { 0.05 } else { 0.2 };
+            for p in pos.iter_mut() {
+                let noise = Vector2::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5);
+                *p += vel * 0.25 + noise * (2.0 * scale);
+            }
+        }
+        core::array::from_fn(|k| {
+            let (mut covered, mut n) = (0, 0);
+            for t in 200..STEPS - PRED_STEPS {
+                let (_, preds, radii) = &issued[t];
+                let later = &issued[t + k + 1].0;
+                for (i, (p, r)) in preds.iter().zip(radii).enumerate() {
+                    n += 1;
+                    if (later[i] - p.future[k]).norm() <= r.radii_m[k] {
+                        covered += 1;
+                    }
+                }
+            }
+            covered as f64 / n as f64
+        })
+    }
+
+    #[test]
+    fn the_population_prior_covers_short_tracks() {
+        let prior = short_track_coverage(DtAciConfig {
+            population_prior: true,
+            ..DtAciConfig::default()
+        });
+        for (h, c) in prior.iter().enumerate() {
+            assert!((c - 0.9).abs() <= 0.02, "prior, horizon {}: {prior:?}", h + 1);
+        }
+        // Each track starting afresh never adapts within its life.
+        let restart = short_track_coverage(DtAciConfig::default());
+        assert!(
+            restart.iter().any(|c| (c - 0.9).abs() > 0.02),
+            "per-track restart: {restart:?}"
+        );
     }
 
     #[test]

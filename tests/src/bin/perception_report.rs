@@ -9,6 +9,8 @@ use anyhow::Context;
 use clap::Parser;
 use plotters::prelude::*;
 use plotters::style::{FontStyle, register_font};
+use sonic_models::config;
+use sonic_models::dtaci::DtAciConfig;
 use sonic_models::predict::PRED_STEPS;
 use sonic_sim::world::Scenario;
 use sonic_tests::{Harness, RadiusSample, Summary, measure};
@@ -38,6 +40,10 @@ struct Args {
     /// constant velocity.
     #[arg(long)]
     predictor: Option<PathBuf>,
+    /// DtACI settings (TOML, any of the fields of `[perception.dtaci]` in config/sonicd.toml)
+    /// in place of the defaults.
+    #[arg(long)]
+    dtaci: Option<PathBuf>,
 }
 
 /// The font the simulator's renderer embeds (DejaVu Sans).
@@ -45,12 +51,25 @@ static FONT: &[u8] = include_bytes!("../../../sim/assets/DejaVuSans.ttf");
 
 fn main() -> anyhow::Result<()> {
     let args = Args::parse();
+    let dtaci: DtAciConfig = match &args.dtaci {
+        Some(path) => {
+            let text = config::read(path)?;
+            let origin = path.display().to_string();
+            let layer = config::Layer {
+                origin: &origin,
+                text: &text,
+            };
+            config::load(layer, &[], &[])?.config
+        }
+        None => DtAciConfig::default(),
+    };
     // Seeds 1000 + k: the test range of the reference is 1042 + 2k; any fixed range will do.
     let seeds = |n: u64| (0..n).map(|k| 1000 + k);
     let harness = |scenario, steps, model: &Option<PathBuf>| {
         let mut h = Harness::new(scenario, steps);
         h.lidar.legs = args.legs;
         h.perception.predictor.model.clone_from(model);
+        h.perception.dtaci = dtaci;
         h
     };
     let mut predictors = vec![("CV", None)];
