@@ -2,8 +2,8 @@
 //! candidate plan holds one velocity for a few steps, then heads straight for the goal at full
 //! speed. Plans that collide within the horizon are ruled out (or, when all do, the latest
 //! collision wins); among the rest the plan with the earliest estimated arrival wins, each step
-//! that intrudes on a person's next 1.25 s (the ITR event of the paper's appendix) costing
-//! `DANGER_STEPS` steps of arrival time.
+//! that intrudes on a person's next 1.25 s (the ITR event of the paper's appendix, with a wider
+//! reach) costing `DANGER_STEPS` steps of arrival time.
 //!
 //! [`plan_constant_velocity`] plans on what a robot knows: each person walking on at its current
 //! (predicted) velocity. The simulator's privileged teacher (`sonic_sim::oracle`) scores the same
@@ -18,11 +18,16 @@ use crate::Body;
 
 /// Steps the planner looks ahead (2.5 s).
 pub const HORIZON: usize = 10;
-/// The test's danger window: a step intrudes when the robot is closer than `DANGER_DIST_PAD` plus
-/// its radius to a person's position in any of the next `DANGER_WINDOW` steps.
+/// The danger window: a step intrudes when the robot is closer than `DANGER_DIST_PAD` plus its
+/// radius to a person's position in any of the next `DANGER_WINDOW` steps (the ITR event of the
+/// paper's appendix, whose window this is).
 pub const DANGER_WINDOW: usize = 5;
-/// The nominal human radius of the danger test (the ITR metric of the paper's appendix; the reference scores it with 0.3 m whatever the radius).
-const DANGER_DIST_PAD: f64 = 0.3;
+/// The person's reach in the danger test. The ITR metric scores 0.3 m whatever the radius (as the
+/// reference does); the planner keeps 0.2 m more, because the people it plans around need not
+/// walk on as predicted. On the validation seeds (100-101, 2 x 250 episodes) the wider reach
+/// raised the planner's SR from 94.6 to 97.4 % at 1 m/s and from 85.4 to 88.0 % at 0.7 m/s;
+/// 0.4 m and 0.6 m did less.
+const DANGER_DIST_PAD: f64 = 0.5;
 /// Arrival steps one danger step costs.
 const DANGER_STEPS: f64 = 6.0;
 /// Safety margin added to the collision distance, and checked at mid-step too (the world only
