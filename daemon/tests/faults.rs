@@ -21,7 +21,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use common::{Killed, SONICD, devices, private_ipc, sonicctl, temp_dir};
+use common::{Killed, SONICD, devices, private_ipc, realtime_section, sonicctl, temp_dir};
 use iceoryx2::prelude::Node;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -204,9 +204,10 @@ impl Rig {
         std::fs::write(
             &config,
             format!(
-                "[devices]\nlidar = \"{}\"\nmotor = \"{}\"\n[recorder]\nenabled = false\n",
+                "[devices]\nlidar = \"{}\"\nmotor = \"{}\"\n[recorder]\nenabled = false\n{}",
                 lidar_line.path.display(),
-                board_line.path.display()
+                board_line.path.display(),
+                realtime_section()
             ),
         )
         .unwrap();

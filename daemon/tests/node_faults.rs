@@ -22,7 +22,9 @@ use std::sync::{Arc, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
-use common::{Killed, devices, private_ipc, signal, sonicctl, spawn_robot_node, temp_dir};
+use common::{
+    Killed, devices, private_ipc, realtime_section, signal, sonicctl, spawn_robot_node, temp_dir,
+};
 use iceoryx2::prelude::Node;
 use sonic_drivers::pty::{PtyDevice, is_hangup};
 use sonic_drivers::rosmaster::driver::{MotorConfig, duty_for};
@@ -205,10 +207,10 @@ impl Rig {
         std::fs::write(
             &config,
             format!(
-                "[devices]\nlidar = \"{}\"\nmotor = \"{}\"\n[recorder]\nenabled = false\n\
-                 [realtime]\nfifo_priority = 0\nlock_memory = false\n",
+                "[devices]\nlidar = \"{}\"\nmotor = \"{}\"\n[recorder]\nenabled = false\n{}",
                 emulator.path().display(),
-                board_line.path.display()
+                board_line.path.display(),
+                realtime_section()
             ),
         )
         .unwrap();

@@ -132,6 +132,17 @@ pub fn sonicctl_env(args: &[&str], env: &[(&str, &Path)]) -> (Option<i32>, Strin
     )
 }
 
+/// The `[realtime]` section of a fault test's daemon config: the settings off, unless the
+/// environment sets `SONICD_TEST_REALTIME=1`, which keeps the embedded ones (SCHED_FIFO 40 and
+/// mlockall, as on the robot). `tests/fault-matrix.sh` runs the fault tests both ways.
+pub fn realtime_section() -> &'static str {
+    if std::env::var("SONICD_TEST_REALTIME").as_deref() == Ok("1") {
+        ""
+    } else {
+        "[realtime]\nfifo_priority = 0\nlock_memory = false\n"
+    }
+}
+
 /// A hardware-mode config in `dir` for a daemon with absent devices (the drivers keep trying in
 /// the background and the supervisor holds the robot), no realtime settings and no recording
 /// unless asked.
