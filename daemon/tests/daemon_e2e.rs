@@ -181,7 +181,10 @@ fn a_silent_lidar_stops_the_wheels_within_two_scan_periods_and_100_ms() {
 #[test]
 fn a_policy_returning_nan_stops_the_wheels_within_100_ms() {
     let (took, faults) = time_to_stop("nan", "policy-nan");
-    eprintln!("policy NaN: zero wheels {:.1} ms after the fault", took.as_secs_f64() * 1e3);
+    eprintln!(
+        "policy NaN: zero wheels {:.1} ms after the fault",
+        took.as_secs_f64() * 1e3
+    );
     assert!(
         faults & Fault::BadPolicyOutput as u32 != 0,
         "faults {faults:#x}"

@@ -401,12 +401,18 @@ impl DtAci {
                     };
                     own.update_against(score, judged, &cfg, &mut self.rng);
                 }
-                let state = &self.states[idx];
-                let issued = core::array::from_fn(|h| self.issuer(&state.learners[h], h).q);
+                // The thresholds judged later, kept only where a setting judges by them.
+                if cfg.score_issued {
+                    let state = &self.states[idx];
+                    let issued = core::array::from_fn(|h| self.issuer(&state.learners[h], h).q);
+                    let head = state.head;
+                    self.states[idx].issued[head] = issued;
+                }
                 let state = &mut self.states[idx];
+                if cfg.population_prior {
+                    state.population_issued[state.head] = self.population.map(|l| l.q);
+                }
                 state.history[state.head] = p.future;
-                state.issued[state.head] = issued;
-                state.population_issued[state.head] = self.population.map(|l| l.q);
                 state.head = (state.head + 1) % PRED_STEPS;
                 state.run = (state.run + 1).min(PRED_STEPS);
             } else {
@@ -415,8 +421,7 @@ impl DtAci {
             }
             let state = &self.states[idx];
             let radii_m = core::array::from_fn(|h| {
-                self.issuer(&state.learners[h], h)
-                    .predict(cfg.initial_m[h])
+                self.issuer(&state.learners[h], h).predict(cfg.initial_m[h])
             });
             let _ = out.people.push(PersonRadii { id: p.id, radii_m });
         }
@@ -585,7 +590,11 @@ mod tests {
             ..DtAciConfig::default()
         });
         for (h, c) in prior.iter().enumerate() {
-            assert!((c - 0.9).abs() <= 0.02, "prior, horizon {}: {prior:?}", h + 1);
+            assert!(
+                (c - 0.9).abs() <= 0.02,
+                "prior, horizon {}: {prior:?}",
+                h + 1
+            );
         }
         // Each track starting afresh never adapts within its life.
         let restart = short_track_coverage(DtAciConfig::default());
