@@ -60,9 +60,9 @@ enum Command {
         /// Continue from OUT/checkpoint.toml if it exists (`--steps` may extend the run).
         #[arg(long)]
         resume: bool,
-        /// Start the networks from the weights of the checkpoint in this run directory
-        /// (fine-tuning under this run's config; the network must be the same). With `--resume`,
-        /// only when OUT holds no checkpoint yet.
+        /// Start the networks from the checkpoint in this run directory: the policy it exports
+        /// (its weight average, if any) and its cost critic (fine-tuning under this run's config;
+        /// the network must be the same). With `--resume`, only when OUT holds no checkpoint yet.
         #[arg(long)]
         init: Option<PathBuf>,
     },

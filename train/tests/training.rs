@@ -394,5 +394,22 @@ fn a_run_started_from_a_checkpoint_keeps_its_weights_and_only_its_weights() {
     wider.net.mlp = 32;
     let err = Trainer::init_from(&wider, &dir).err().unwrap().to_string();
     assert!(err.contains("network config"), "{err}");
+    // A run that averages its last updates exports the mean, and a fine-tune starts from it.
+    let mut averaged = cfg.clone();
+    averaged.total_steps = 2 * (cfg.ppo.num_envs * cfg.ppo.rollout_len) as u64;
+    averaged.average_updates = 2;
+    let mut run = Trainer::new(&averaged).unwrap();
+    run.update().unwrap();
+    let after_first = run.actor_params().to_vec();
+    run.update().unwrap();
+    run.save(&dir).unwrap();
+    let mean: Vec<Vec<f32>> = after_first
+        .iter()
+        .zip(run.actor_params())
+        .map(|(a, b)| a.iter().zip(b).map(|(a, b)| (a + b) / 2.0).collect())
+        .collect();
+    let started = Trainer::init_from(&tuned, &dir).unwrap();
+    assert_eq!(started.actor_params(), &mean[..]);
+    assert_ne!(started.actor_params(), run.actor_params());
     let _ = std::fs::remove_dir_all(&dir);
 }

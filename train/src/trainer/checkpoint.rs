@@ -171,9 +171,10 @@ impl Trainer {
         Ok(())
     }
 
-    /// A new run of `cfg` whose networks start from the weights of the checkpoint in `dir`
-    /// (fine-tuning; the network config must be the same). Optimisers, lambda, RNGs, statistics
-    /// and episodes start fresh, as in [`Trainer::new`].
+    /// A new run of `cfg` whose networks start from the checkpoint in `dir` (fine-tuning; the
+    /// network config must be the same): the actor-critic it exports (the mean over its averaged
+    /// updates, if any) and its cost critic. Optimisers, lambda, RNGs, statistics and episodes
+    /// start fresh, as in [`Trainer::new`].
     pub fn init_from(cfg: &TrainConfig, dir: &Path) -> Result<Self, TrainError> {
         let (meta, mut tensors, warnings) = Self::read_checkpoint(dir)?;
         if meta.config.net != cfg.net {
@@ -183,7 +184,15 @@ impl Trainer {
             ));
         }
         let mut t = Self::new(cfg)?;
-        tensors.truncate(t.ac_params.len() + t.cost_params.len());
+        let (na, nc) = (t.ac_params.len(), t.cost_params.len());
+        if meta.averaged > 0 && tensors.len() == 3 * (na + nc) + na {
+            let k = meta.averaged as f32;
+            let sums = tensors.split_off(3 * (na + nc));
+            for (p, s) in tensors.iter_mut().zip(sums) {
+                *p = s.into_iter().map(|v| v / k).collect();
+            }
+        }
+        tensors.truncate(na + nc);
         t.load_params(&dir.join("weights.bin"), tensors)?;
         t.warnings = warnings;
         Ok(t)
