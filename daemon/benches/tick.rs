@@ -2,19 +2,26 @@
 //! people, the simulated RPLIDAR) as `sonicd --sim` runs them (`sonicd::stack`): the ORCA stack
 //! drives the robot through the crowd, and the ONNX decision core decides on the same predictions
 //! and odometry each step. Wall time and the thread's CPU time of every call (the CPU time leaves
-//! out the time the thread waited for a core on a loaded machine), p50 / p99 / max over the steps
+//! out the time the thread waited for a core on a loaded machine), p50 / p99 / p99.99 / max over the steps
 //! after a warm-up. The chain is perception + prediction + decision with the ONNX policy, measured
 //! as one interval per step (the goal: p99 < 1 ms).
+//!
+//! The row "allocator in decision-onnx" is the time the ONNX decision spent inside the system
+//! allocator (tract allocates every op's output: 128 allocations a decision), each call timed.
 //!
 //! `cargo bench -p sonicd --bench tick` (`SONIC_BENCH_STEPS=N` for another step count).
 
 use std::time::Instant;
 
+use sonic_alloc_count::{CountingAlloc, allocator_time_during};
 use sonicd::config::BuiltIn;
 use sonicd::runtime::clock_ns;
 use sonicd::stack::{stand_in_with_onnx, start_episode};
 
 const WARM_UP_STEPS: usize = 200;
+
+#[global_allocator]
+static GLOBAL: CountingAlloc = CountingAlloc;
 
 /// Wall and CPU microseconds of every call of one stage.
 #[derive(Default)]
@@ -38,12 +45,16 @@ impl Samples {
 
     fn row(&mut self, name: &str) -> String {
         let [w, c] = [&mut self.wall_us, &mut self.cpu_us].map(|v| {
+            if v.iter().all(|x| x.is_nan()) {
+                return "- | - | - | -".to_owned();
+            }
             v.sort_unstable_by(f64::total_cmp);
             let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
             format!(
-                "{:.1} | {:.1} | {:.1}",
+                "{:.1} | {:.1} | {:.1} | {:.1}",
                 q(0.5),
                 q(0.99),
+                q(0.9999),
                 v.last().copied().unwrap_or(0.0)
             )
         });
@@ -75,8 +86,9 @@ fn main() -> anyhow::Result<()> {
         "decision-orca",
         "actuation",
         "chain: perception + prediction + decision-onnx",
+        "allocator in decision-onnx",
     ];
-    let mut samples: [Samples; 6] = Default::default();
+    let mut samples: [Samples; 7] = Default::default();
     let (mut tracked, mut rows, mut episodes) = (0usize, 0usize, 0usize);
     let load_before = load_average();
     for k in 0..WARM_UP_STEPS + steps {
@@ -89,13 +101,20 @@ fn main() -> anyhow::Result<()> {
             decision_orca,
             actuation,
             chain,
+            allocator,
         ] = &mut samples;
         let scan = sim.scan();
-        let decision = chain.time(keep, || {
+        let (decision, in_allocator) = chain.time(keep, || {
             perception.time(keep, || stack.perceive(scan, &odom));
             prediction.time(keep, || stack.predict().unwrap());
-            decision_onnx.time(keep, || onnx.step(now_ns, &stack.predictions, &odom))
+            decision_onnx.time(keep, || {
+                allocator_time_during(|| onnx.step(now_ns, &stack.predictions, &odom))
+            })
         });
+        if keep {
+            allocator.wall_us.push(in_allocator.as_secs_f64() * 1e6);
+            allocator.cpu_us.push(f64::NAN);
+        }
         anyhow::ensure!(
             decision.policy_ok == 1,
             "the ONNX policy failed at step {k}"
@@ -130,9 +149,9 @@ fn main() -> anyhow::Result<()> {
     );
     println!();
     println!(
-        "| stage | wall p50 (us) | wall p99 (us) | wall max (us) | CPU p50 (us) | CPU p99 (us) | CPU max (us) | calls |"
+        "| stage | wall p50 (us) | wall p99 (us) | wall p99.99 (us) | wall max (us) | CPU p50 (us) | CPU p99 (us) | CPU p99.99 (us) | CPU max (us) | calls |"
     );
-    println!("|---|---|---|---|---|---|---|---|");
+    println!("|---|---|---|---|---|---|---|---|---|---|");
     for (s, name) in samples.iter_mut().zip(names) {
         println!("{}", s.row(name));
     }

@@ -23,6 +23,7 @@
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
 
 /// The system allocator, counting the heap use of threads inside [`heap_use_during`].
 pub struct CountingAlloc;
@@ -63,6 +64,23 @@ thread_local! {
     static DEPTH: Cell<u32> = const { Cell::new(0) };
     /// Heap use of this thread while inside one, since it started.
     static TOTAL: Cell<HeapUse> = const { Cell::new(HeapUse::ZERO) };
+    /// Whether this thread is inside [`allocator_time_during`].
+    static TIMING: Cell<bool> = const { Cell::new(false) };
+    /// Nanoseconds this thread spent in the system allocator while timing.
+    static NANOS: Cell<u64> = const { Cell::new(0) };
+}
+
+/// Runs one call into the system allocator, timed while the thread is inside
+/// [`allocator_time_during`].
+fn timed<T>(call: impl FnOnce() -> T) -> T {
+    if !TIMING.try_with(Cell::get).unwrap_or(false) {
+        return call();
+    }
+    let start = Instant::now();
+    let r = call();
+    let ns = start.elapsed().as_nanos() as u64;
+    let _ = NANOS.try_with(|n| n.set(n.get() + ns));
+    r
 }
 
 fn note(allocations: u64, bytes: usize, frees: u64) {
@@ -84,28 +102,29 @@ fn note(allocations: u64, bytes: usize, frees: u64) {
     });
 }
 
-// SAFETY: every call is forwarded unchanged to `System`; the counting only touches an atomic flag
-// and const-initialised thread-locals without destructors, none of which allocates.
+// SAFETY: every call is forwarded unchanged to `System`; the counting and the timing only touch an
+// atomic flag, const-initialised thread-locals without destructors and the monotonic clock, none of
+// which allocates.
 unsafe impl GlobalAlloc for CountingAlloc {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
         note(1, layout.size(), 0);
         // SAFETY: same contract as the caller's.
-        unsafe { System.alloc(layout) }
+        timed(|| unsafe { System.alloc(layout) })
     }
     unsafe fn alloc_zeroed(&self, layout: Layout) -> *mut u8 {
         note(1, layout.size(), 0);
         // SAFETY: same contract as the caller's.
-        unsafe { System.alloc_zeroed(layout) }
+        timed(|| unsafe { System.alloc_zeroed(layout) })
     }
     unsafe fn realloc(&self, ptr: *mut u8, layout: Layout, new_size: usize) -> *mut u8 {
         note(1, new_size, 0);
         // SAFETY: same contract as the caller's.
-        unsafe { System.realloc(ptr, layout, new_size) }
+        timed(|| unsafe { System.realloc(ptr, layout, new_size) })
     }
     unsafe fn dealloc(&self, ptr: *mut u8, layout: Layout) {
         note(0, 0, 1);
         // SAFETY: same contract as the caller's.
-        unsafe { System.dealloc(ptr, layout) }
+        timed(|| unsafe { System.dealloc(ptr, layout) })
     }
 }
 
@@ -148,6 +167,39 @@ pub fn heap_use_during<R>(f: impl FnOnce() -> R) -> (R, HeapUse) {
     (r, TOTAL.with(Cell::get).since(before))
 }
 
+/// Runs `f` and returns its result with the time the calling thread spent inside the system
+/// allocator meanwhile (`alloc`, `alloc_zeroed`, `realloc` and `dealloc`, each call timed with
+/// [`Instant`], whose own cost of some tens of nanoseconds per call is included).
+///
+/// # Panics
+///
+/// When [`CountingAlloc`] is not this binary's `#[global_allocator]`, or when nested.
+pub fn allocator_time_during<R>(f: impl FnOnce() -> R) -> (R, Duration) {
+    let ((), _) = heap_use_during(|| ());
+    assert!(!TIMING.get(), "allocator_time_during does not nest");
+    let before = NANOS.get();
+    let timing = Timing::enter();
+    let r = f();
+    drop(timing);
+    (r, Duration::from_nanos(NANOS.get() - before))
+}
+
+/// Stops the timing on every exit, a panic included.
+struct Timing;
+
+impl Timing {
+    fn enter() -> Timing {
+        TIMING.set(true);
+        Timing
+    }
+}
+
+impl Drop for Timing {
+    fn drop(&mut self) {
+        TIMING.set(false);
+    }
+}
+
 /// Runs `f` and returns its result with the allocations (`alloc`, `alloc_zeroed` and `realloc`
 /// calls) it made on the calling thread; see [`heap_use_during`].
 pub fn allocations_during<R>(f: impl FnOnce() -> R) -> (R, u64) {
@@ -176,6 +228,20 @@ mod tests {
                 frees: 1
             }
         );
+    }
+
+    #[test]
+    fn times_the_allocator_only_where_it_is_called() {
+        let ((), none) = allocator_time_during(|| {
+            black_box(1 + 1);
+        });
+        assert_eq!(none, Duration::ZERO);
+        let ((), some) = allocator_time_during(|| {
+            for n in 1..100 {
+                drop(black_box(Vec::<u8>::with_capacity(n * 1000)));
+            }
+        });
+        assert!(some > Duration::ZERO);
     }
 
     #[test]
