@@ -136,7 +136,7 @@ impl StackEnv {
         self.stack.perceive_as(perception, scan, &odom, &truth);
         self.stack.predict()?;
         self.seen = Some(self.stack.observe(stamp_ns, &odom));
-        self.observation = self.stack.decision.observation().clone();
+        self.observation = *self.stack.decision.observation();
         if !self.env.perception.aci_inputs {
             for row in self.observation.humans.iter_mut() {
                 row[HUMAN_POSITION_FEATURES..].fill(0.0);
@@ -217,7 +217,7 @@ impl StackEnv {
 fn stack_daemon_config(config: &StackConfig, env: &SonicEnvConfig) -> Result<Config, EnvError> {
     let mut daemon = config.daemon_config()?;
     daemon.perception.predictor = env.perception.predictor.clone();
-    daemon.perception.dtaci = env.perception.dtaci.clone();
+    daemon.perception.dtaci = env.perception.dtaci;
     daemon.perception.observation = env.perception.observation;
     Ok(daemon)
 }

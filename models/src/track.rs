@@ -114,8 +114,7 @@ impl TrackerConfig {
                 "tracker.min_detection_ratio",
                 self.min_detection_ratio,
                 "a number in [0, 1)",
-            )
-            .into());
+            ));
         }
         check_range("tracker.gate_m", self.gate_m, 1e-3, 100.0)?;
         check_range(

@@ -154,7 +154,8 @@ enum Command {
         /// order), instead of running the jobs.
         #[arg(long, value_name = "SCRIPT", conflicts_with = "table")]
         slurm: Option<PathBuf>,
-        /// Only gather the evaluations' JSON into OUT/table.md (the sweep's last job).
+        /// Only gather the evaluations' JSON into OUT/table.md (the sweep's last job; before the
+        /// end, the table of the runs finished so far).
         #[arg(long)]
         table: bool,
     },

@@ -123,6 +123,7 @@ struct Training {
     dir: PathBuf,
     variant: Variant,
     cost_limit: Option<f64>,
+    seed: u64,
     /// The generated layer's text, if the run has one.
     layer: Option<String>,
     /// `sonic-train` arguments.
@@ -201,6 +202,63 @@ fn paper_row(variant: Variant, predictor: bool) -> &'static str {
         Variant::Sonic if predictor => "SoNIC (w/ GST)",
         Variant::Sonic => "SoNIC (w/ CV)",
     }
+}
+
+/// The published SR / CR / ITR (%) of a learned row in a scenario
+/// (`shared/reference/results-tables.md`: the paper's Tables I-III and the CoRL 2025 version's
+/// Groups column; each a mean over 3 training seeds x 5 test seeds x 250 episodes).
+fn published(variant: Variant, predictor: bool, scenario: &str) -> Option<[f64; 3]> {
+    let rows: [[Option<[f64; 3]>; 4]; 6] = [
+        // in distribution, rushing, social force, groups
+        [
+            Some([92.67, 7.33, 10.62]),
+            Some([74.19, 25.81, 18.23]),
+            Some([95.68, 4.32, 9.98]),
+            Some([71.07, 28.93, 20.17]),
+        ],
+        [
+            Some([94.08, 5.92, 8.81]),
+            Some([76.96, 23.04, 15.84]),
+            Some([97.41, 2.59, 8.07]),
+            Some([83.12, 16.88, 12.67]),
+        ],
+        [
+            Some([94.91, 5.09, 6.68]),
+            Some([80.53, 19.47, 12.13]),
+            Some([98.40, 1.60, 6.32]),
+            None,
+        ],
+        [
+            Some([93.79, 5.71, 4.74]),
+            Some([82.53, 17.31, 8.94]),
+            Some([96.29, 2.99, 4.17]),
+            None,
+        ],
+        [
+            Some([96.03, 3.73, 2.40]),
+            Some([87.07, 12.75, 5.29]),
+            Some([98.48, 1.39, 2.04]),
+            Some([94.51, 5.41, 3.00]),
+        ],
+        [
+            Some([96.93, 2.93, 2.72]),
+            Some([87.17, 12.75, 6.82]),
+            Some([98.96, 1.04, 2.66]),
+            Some([94.13, 5.71, 3.55]),
+        ],
+    ];
+    let row = match variant {
+        Variant::RlNoAci => 0,
+        Variant::RlAci => 1,
+        Variant::RlAciPenalty => 2,
+        Variant::CrlCollision => 3,
+        Variant::Sonic if predictor => 5,
+        Variant::Sonic => 4,
+    };
+    let col = ["in-distribution", "rushing", "social-force", "groups"]
+        .iter()
+        .position(|s| *s == scenario)?;
+    rows[row][col]
 }
 
 fn path_arg(p: &Path) -> String {
@@ -434,12 +492,14 @@ impl Plan {
 
     /// The markdown table of the sweep: a row per variant (and cost limit), a column per
     /// scenario, each cell SR / CR / ITR as mean ± std over every training seed x test seed pair
-    /// (the sample std over the per-seed rows of the evaluations' JSON, as the paper reports).
+    /// of the row's finished runs (the sample std over the per-seed rows of the evaluations'
+    /// JSON, as the paper reports), the published figure in brackets. A run is finished when
+    /// every one of its evaluations has its JSON; each row names its finished seeds, so the
+    /// table can be written while the sweep is under way.
     fn table(&self) -> anyhow::Result<String> {
         let e = &self.spec.eval;
         let with_limits = self.trainings.iter().any(|t| t.cost_limit.is_some());
         let mut s = String::new();
-        let seeds: Vec<String> = self.spec.seeds.iter().map(u64::to_string).collect();
         let last = e.first_seed + e.seeds - 1;
         let test_seeds = if e.seeds == 1 {
             format!("1 test seed ({last})")
@@ -448,21 +508,19 @@ impl Plan {
         };
         writeln!(
             s,
-            "SR / CR / ITR (%), mean ± std over {} training seeds ({}) x {test_seeds}, {} episodes each; sweep {}.\n",
-            seeds.len(),
-            seeds.join(", "),
+            "SR / CR / ITR (%) over {test_seeds}, {} episodes each: mean ± std over every training seed x test seed pair of a row's finished runs, the published figure (3 training seeds) in brackets; sweep {}.\n",
             e.episodes,
             self.file.display()
         )?;
         let limit_col = if with_limits { " cost limit |" } else { "" };
         writeln!(
             s,
-            "| variant | paper's row |{limit_col} {} |",
+            "| variant | paper's row |{limit_col} training seeds | {} |",
             e.scenarios.join(" | ")
         )?;
         writeln!(
             s,
-            "|---|---|{}{}",
+            "|---|---|{}---|{}",
             if with_limits { "---|" } else { "" },
             "---|".repeat(e.scenarios.len())
         )?;
@@ -490,31 +548,65 @@ impl Plan {
                     None => line.push_str(" - |"),
                 }
             }
-            for scenario in &e.scenarios {
-                let mut per_seed: Vec<Summary> = Vec::new();
-                for &i in runs {
-                    let eval = self
-                        .evals
-                        .iter()
-                        .find(|x| x.training == i && &x.scenario == scenario)
-                        .context("every run has an evaluation per scenario")?;
-                    let result = read_evaluation(&eval.json).with_context(|| {
-                        format!("evaluation job {} has not finished", eval.name)
-                    })?;
-                    check_protocol(&result, e, scenario)
-                        .with_context(|| format!("{}", eval.json.display()))?;
-                    per_seed.extend(result.per_seed);
+            let mut per_scenario: Vec<Vec<Summary>> = vec![Vec::new(); e.scenarios.len()];
+            let mut finished = Vec::new();
+            for &i in runs {
+                if let Some(results) = self.finished_evaluations(i)? {
+                    for (cell, r) in per_scenario.iter_mut().zip(results) {
+                        cell.extend(r.per_seed);
+                    }
+                    finished.push(self.trainings[i].seed.to_string());
                 }
-                let (m, d) = Summary::mean_std(&per_seed);
-                write!(
-                    line,
-                    " {:.2} ± {:.2} / {:.2} ± {:.2} / {:.2} ± {:.2} |",
-                    m.sr, d.sr, m.cr, d.cr, m.itr, d.itr
-                )?;
+            }
+            let of = format!("(of {})", runs.len());
+            if finished.is_empty() {
+                write!(line, " none {of} |")?;
+            } else {
+                write!(line, " {} {of} |", finished.join(", "))?;
+            }
+            for (scenario, per_seed) in e.scenarios.iter().zip(&per_scenario) {
+                if per_seed.is_empty() {
+                    line.push_str(" -");
+                } else {
+                    let (m, d) = Summary::mean_std(per_seed);
+                    write!(
+                        line,
+                        " {:.2} ± {:.2} / {:.2} ± {:.2} / {:.2} ± {:.2}",
+                        m.sr, d.sr, m.cr, d.cr, m.itr, d.itr
+                    )?;
+                }
+                match published(*variant, predictor, scenario) {
+                    Some([sr, cr, itr]) => write!(line, " ({sr:.2} / {cr:.2} / {itr:.2}) |")?,
+                    None => line.push_str(" |"),
+                }
             }
             writeln!(s, "{line}")?;
         }
         Ok(s)
+    }
+
+    /// The evaluations of training run `i`, one per scenario in order, when every one has its
+    /// JSON (None while one is missing); a JSON that is there must be whole and of the sweep's
+    /// protocol.
+    fn finished_evaluations(&self, i: usize) -> anyhow::Result<Option<Vec<Evaluation>>> {
+        let e = &self.spec.eval;
+        let mut results = Vec::with_capacity(e.scenarios.len());
+        for scenario in &e.scenarios {
+            let eval = self
+                .evals
+                .iter()
+                .find(|x| x.training == i && &x.scenario == scenario)
+                .context("every run has an evaluation per scenario")?;
+            if !eval.json.exists() {
+                return Ok(None);
+            }
+            let result = read_evaluation(&eval.json)
+                .with_context(|| format!("evaluation job {}", eval.name))?;
+            check_protocol(&result, e, scenario)
+                .with_context(|| format!("{}", eval.json.display()))?;
+            results.push(result);
+        }
+        Ok(Some(results))
     }
 
     /// Writes the Slurm scripts: `script` (the training array), `STEM-eval.sbatch` (the
@@ -814,6 +906,7 @@ impl Training {
             dir,
             variant,
             cost_limit,
+            seed,
             layer,
             args,
             predictor: cfg.env.perception.predictor.model.clone(),

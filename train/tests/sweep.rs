@@ -310,17 +310,26 @@ fn tiny_runs_here_and_a_finished_job_is_not_run_again() {
     }
     let table = std::fs::read_to_string(out.join("table.md")).unwrap();
     assert!(
-        table.contains("| variant | paper's row | in-distribution | social-force |"),
+        table.contains(
+            "| variant | paper's row | training seeds | in-distribution | social-force |"
+        ),
         "{table}"
     );
-    let row = table
-        .lines()
-        .find(|l| l.starts_with("| `sonic` | SoNIC (w/ CV) |"))
-        .unwrap_or_else(|| panic!("{table}"));
-    // Two cells, each SR / CR / ITR as mean ± std.
+    let sonic_row = |table: &str| {
+        table
+            .lines()
+            .find(|l| l.starts_with("| `sonic` | SoNIC (w/ CV) |"))
+            .unwrap_or_else(|| panic!("{table}"))
+            .to_owned()
+    };
+    let row = sonic_row(&table);
+    // Both seeds, then two cells, each SR / CR / ITR as mean ± std beside the paper's figure.
+    assert!(row.contains("| 1, 2 (of 2) |"), "{row}");
     assert_eq!(row.matches('±').count(), 6, "{row}");
+    assert!(row.contains("(96.03 / 3.73 / 2.40)"), "{row}");
+    assert!(row.contains("(98.48 / 1.39 / 2.04)"), "{row}");
     assert!(
-        table.contains("2 training seeds (1, 2) x 1 test seed (0), 2 episodes each"),
+        table.contains("over 1 test seed (0), 2 episodes each"),
         "{table}"
     );
 
@@ -334,6 +343,11 @@ fn tiny_runs_here_and_a_finished_job_is_not_run_again() {
 
     // A missing or cut-off evaluation and a run without its marker run again, and only they.
     std::fs::remove_file(out.join("sonic-seed-1/eval-in-distribution.json")).unwrap();
+    // Meanwhile the table has the finished run alone.
+    ok(sweep(&["--table"]));
+    let partial = sonic_row(&std::fs::read_to_string(out.join("table.md")).unwrap());
+    assert!(partial.contains("| 2 (of 2) |"), "{partial}");
+    assert_ne!(partial, row, "one seed's figures, not two");
     let cut = std::fs::read_to_string(&json).unwrap();
     std::fs::write(&json, &cut[..cut.len() / 2]).unwrap();
     std::fs::remove_file(out.join("sonic-seed-2/done")).unwrap();
