@@ -28,7 +28,7 @@ fn min_per_tick(batches: usize, mut run: impl FnMut()) -> f64 {
 
 fn main() {
     // DtACI: 20 people measured every tick, all 5 horizons scored.
-    // Also with the population prior and the issued thresholds scored.
+    // Also with the population prior and the issued thresholds scored, and calibrated.
     let frames = common::prediction_frames(&mut common::walkers());
     let variants = [
         ("", DtAciConfig::default()),
@@ -37,6 +37,15 @@ fn main() {
             DtAciConfig {
                 population_prior: true,
                 score_issued: true,
+                ..DtAciConfig::default()
+            },
+        ),
+        (
+            ", calibrated (quantile loss, population prior, calibration rate 0.01)",
+            DtAciConfig {
+                quantile_loss: true,
+                population_prior: true,
+                calibration_rate: 0.01,
                 ..DtAciConfig::default()
             },
         ),

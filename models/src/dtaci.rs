@@ -13,10 +13,12 @@
 //! (the reference scores against predictions from before the gap). Memory is bounded: per
 //! person, 5 learners and the last 5 predictions (the reference's logs grow forever).
 //!
-//! Two settings beyond the reference, off by default ([`DtAciConfig::population_prior`],
-//! [`DtAciConfig::score_issued`]): a population learner per horizon, learning once per step from
-//! every person's scores, that new people start from; and experts judged by the thresholds they
-//! issued with the prediction being scored.
+//! Three settings beyond the reference, off by default ([`DtAciConfig::population_prior`],
+//! [`DtAciConfig::score_issued`], [`DtAciConfig::calibration_rate`]): a population learner per
+//! horizon, learning once per step from every person's scores, that new people start from;
+//! experts judged by the thresholds they issued with the prediction being scored; and a target
+//! per horizon, shared by every learner, that moves until the radii as issued cover 1 - alpha of
+//! the later positions.
 //!
 //! Capacity: [`MAX_TRACKS`] people. A person beyond it gets the initial radii q0 and learns
 //! nothing until a slot frees up. The expert draws come from one seeded `ChaCha8Rng`, consumed in
@@ -61,6 +63,21 @@ pub struct DtAciConfig {
     /// (instead of starting from `initial_m` and issuing it): a new track, or one an ID switch
     /// restarted, does not begin from scratch.
     pub population_prior: bool,
+    /// Step size, per score, of the miscoverage target every learner of a horizon aims at (0:
+    /// `alpha` itself, the reference's). Above 0, horizon h's target starts at `alpha` and, once
+    /// per step, moves by this rate times the sum over that step's scores of (alpha - 1 where the
+    /// score fell outside the radius issued with its prediction, else 0): adaptive conformal
+    /// inference over every person's learners at once, so that the radii as issued (the ones the
+    /// policy acted on) cover 1 - alpha of the later positions in the long run, whatever the lag
+    /// between issue and score or short tracks cost the per-person learners. The target is held
+    /// within [-1, 1] (below 0 every learner of the horizon grows its radius).
+    pub calibration_rate: f64,
+    /// Judge the experts by the pinball loss of the 1 - alpha quantile, which the radius is:
+    /// a miss by u costs (1 - alpha) u, a cover by u costs alpha u. The reference's loss,
+    /// alpha u - min(u, 0) with u = s - q, weighs them the other way round (a cover costs nine
+    /// times a miss), so the weights favour the expert with the smallest threshold and the
+    /// issued radius covers less than each expert's own threshold does.
+    pub quantile_loss: bool,
 }
 
 impl Default for DtAciConfig {
@@ -74,6 +91,8 @@ impl Default for DtAciConfig {
             seed: 0,
             score_issued: false,
             population_prior: false,
+            calibration_rate: 0.0,
+            quantile_loss: false,
         }
     }
 }
@@ -89,6 +108,7 @@ impl Validate for DtAciConfig {
         }
         check_range("dtaci.sigma", self.sigma, 0.0, 1.0)?;
         check_range("dtaci.eta", self.eta, 0.0, 1e3)?;
+        check_range("dtaci.calibration_rate", self.calibration_rate, 0.0, 1.0)?;
         const Q0_FIELDS: [&str; PRED_STEPS] = [
             "dtaci.initial_m[0]",
             "dtaci.initial_m[1]",
@@ -158,7 +178,7 @@ impl Learner {
         rng: &mut impl Rng,
     ) {
         if s.is_finite() {
-            self.apply(&Judgement::of(s, judged, cfg.alpha), cfg, rng);
+            self.apply(&Judgement::of(s, judged, cfg), cfg, rng);
         }
     }
 
@@ -222,12 +242,18 @@ struct Judgement {
 
 impl Judgement {
     /// The judgement of score `s` on thresholds `judged`: pinball loss
-    /// l_k = alpha u - min(u, 0), u = s - q_k, and a miss where q_k < s.
-    fn of(s: f64, judged: [f64; EXPERTS], alpha: f64) -> Self {
+    /// l_k = alpha u - min(u, 0), u = s - q_k (the reference's), or max(u, 0) - alpha u with
+    /// [`DtAciConfig::quantile_loss`]; and a miss where q_k < s.
+    fn of(s: f64, judged: [f64; EXPERTS], cfg: &DtAciConfig) -> Self {
+        let alpha = cfg.alpha;
         Self {
             loss: judged.map(|q| {
                 let u = s - q;
-                alpha * u - u.min(0.0)
+                if cfg.quantile_loss {
+                    u.max(0.0) - alpha * u
+                } else {
+                    alpha * u - u.min(0.0)
+                }
             }),
             miss: judged.map(|q| if q < s { 1.0 } else { 0.0 }),
         }
@@ -263,6 +289,8 @@ struct PersonState {
     /// The population learners' thresholds as they stood when `history[slot]` was predicted
     /// ([`DtAciConfig::population_prior`]).
     population_issued: [[[f64; EXPERTS]; PRED_STEPS]; PRED_STEPS],
+    /// The radii issued with `history[slot]` ([`DtAciConfig::calibration_rate`]).
+    radii_issued: [[f64; PRED_STEPS]; PRED_STEPS],
     /// Consecutive measured steps whose predictions are in `history` (at most K).
     run: usize,
     seen: bool,
@@ -294,7 +322,14 @@ pub struct DtAci {
     /// One learner per horizon fed with every person's scores
     /// ([`DtAciConfig::population_prior`]).
     population: [Learner; PRED_STEPS],
+    /// The miscoverage target of each horizon's learners ([`DtAciConfig::calibration_rate`]).
+    alpha: [f64; PRED_STEPS],
 }
+
+/// The range [`DtAciConfig::calibration_rate`] holds a horizon's target in: wide enough that it
+/// is never reached in use (a bound reached would void the long-run coverage), there so that an
+/// impossible target cannot run away.
+const CALIBRATED_ALPHA: (f64, f64) = (-1.0, 1.0);
 
 impl DtAci {
     /// Validates `config` and seeds the expert-draw RNG with `config.seed`.
@@ -305,6 +340,7 @@ impl DtAci {
             rng: ChaCha8Rng::seed_from_u64(config.seed),
             states: heapless::Vec::new(),
             population: config.initial_m.map(Learner::unscored),
+            alpha: [config.alpha; PRED_STEPS],
         })
     }
 
@@ -313,6 +349,7 @@ impl DtAci {
     pub fn reset(&mut self, seed: u64) {
         self.states.clear();
         self.population = self.config.initial_m.map(Learner::unscored);
+        self.alpha = [self.config.alpha; PRED_STEPS];
         self.rng = ChaCha8Rng::seed_from_u64(seed);
     }
 
@@ -335,6 +372,14 @@ impl DtAci {
     /// (update first, as the reference), stores the new predictions, then issues the radii.
     pub fn step(&mut self, predictions: &PredictionSet, out: &mut RadiusSet) {
         let cfg = self.config;
+        // Each horizon's learners aim at that horizon's target.
+        let mut cfgs = [cfg; PRED_STEPS];
+        for (c, alpha) in cfgs.iter_mut().zip(self.alpha) {
+            c.alpha = alpha;
+        }
+        // Per horizon: this step's scores outside the radius issued with their prediction, and
+        // the number of scores.
+        let mut outside = [(0.0, 0_usize); PRED_STEPS];
         for s in self.states.iter_mut() {
             s.seen = false;
         }
@@ -355,6 +400,7 @@ impl DtAci {
                         history: [[Vector2::zeros(); PRED_STEPS]; PRED_STEPS],
                         issued: [[[0.0; EXPERTS]; PRED_STEPS]; PRED_STEPS],
                         population_issued: [[[0.0; EXPERTS]; PRED_STEPS]; PRED_STEPS],
+                        radii_issued: [[0.0; PRED_STEPS]; PRED_STEPS],
                         head: 0,
                         run: 0,
                         seen: false,
@@ -375,14 +421,20 @@ impl DtAci {
                 continue;
             }
             self.states[idx].seen = true;
-            let pos_ok = p.pos.x.is_finite() && p.pos.y.is_finite();
-            if p.observed && pos_ok {
+            let measured = p.observed && p.pos.x.is_finite() && p.pos.y.is_finite();
+            if measured {
                 // Score horizon h against the prediction made h steps ago, only if every
                 // step since then was measured (our fix: no score across a visibility gap).
                 for h in 1..=self.states[idx].run {
                     let state = &mut self.states[idx];
                     let slot = (state.head + PRED_STEPS - h) % PRED_STEPS;
                     let score = (p.pos - state.history[slot][h - 1]).norm();
+                    let cfg_h = &cfgs[h - 1];
+                    if score.is_finite() {
+                        let miss = score > state.radii_issued[slot][h - 1];
+                        outside[h - 1].0 += f64::from(u8::from(miss));
+                        outside[h - 1].1 += 1;
+                    }
                     let own = &mut state.learners[h - 1];
                     if cfg.population_prior {
                         if !own.scored {
@@ -390,7 +442,7 @@ impl DtAci {
                         }
                         if score.is_finite() {
                             let judged = state.population_issued[slot][h - 1];
-                            batch[h - 1].0.add(&Judgement::of(score, judged, cfg.alpha));
+                            batch[h - 1].0.add(&Judgement::of(score, judged, cfg_h));
                             batch[h - 1].1 += 1;
                         }
                     }
@@ -399,7 +451,7 @@ impl DtAci {
                     } else {
                         own.q
                     };
-                    own.update_against(score, judged, &cfg, &mut self.rng);
+                    own.update_against(score, judged, cfg_h, &mut self.rng);
                 }
                 // The thresholds judged later, kept only where a setting judges by them.
                 if cfg.score_issued {
@@ -423,14 +475,28 @@ impl DtAci {
             let radii_m = core::array::from_fn(|h| {
                 self.issuer(&state.learners[h], h).predict(cfg.initial_m[h])
             });
+            if measured {
+                // Issued with the prediction just stored, the newest in `history`.
+                let state = &mut self.states[idx];
+                state.radii_issued[(state.head + PRED_STEPS - 1) % PRED_STEPS] = radii_m;
+            }
             let _ = out.people.push(PersonRadii { id: p.id, radii_m });
         }
         // The population learns once per step from the mean of the step's scores, each judged
         // by the thresholds the population held when its prediction was made: one update per
         // score would step a whole crowd's worth for a single late judgement.
-        for (learner, (sum, n)) in self.population.iter_mut().zip(&batch) {
+        for ((learner, (sum, n)), cfg_h) in self.population.iter_mut().zip(&batch).zip(&cfgs) {
             if *n > 0 {
-                learner.apply(&sum.scaled(1.0 / *n as f64), &cfg, &mut self.rng);
+                learner.apply(&sum.scaled(1.0 / *n as f64), cfg_h, &mut self.rng);
+            }
+        }
+        // Each horizon's target steps against this step's miscoverage of the issued radii.
+        if cfg.calibration_rate > 0.0 {
+            for (alpha, (missed, n)) in self.alpha.iter_mut().zip(outside) {
+                if n > 0 {
+                    let step = cfg.calibration_rate * (cfg.alpha * n as f64 - missed);
+                    *alpha = (*alpha + step).clamp(CALIBRATED_ALPHA.0, CALIBRATED_ALPHA.1);
+                }
             }
         }
         // A person absent from this step's input has died: drop its state.
@@ -488,6 +554,25 @@ mod tests {
         assert!((l.w.iter().sum::<f64>() - 1.0).abs() < 1e-12);
     }
 
+    /// A score between two thresholds: the reference's loss weighs the cover nine times the
+    /// miss and favours the expert that missed; the quantile loss favours the one that covered.
+    #[test]
+    fn quantile_loss_favours_the_expert_that_covers() {
+        let favoured = |quantile_loss| {
+            let cfg = DtAciConfig {
+                quantile_loss,
+                ..DtAciConfig::default()
+            };
+            let mut rng = ChaCha8Rng::seed_from_u64(1);
+            let mut l = Learner::new(0.1, &mut rng);
+            l.q = [0.1, 0.3, 0.3];
+            l.update(0.25, &cfg, &mut rng);
+            l.w[0] > l.w[1]
+        };
+        assert!(favoured(false), "reference: the missing expert gains");
+        assert!(!favoured(true), "quantile loss: the covering experts gain");
+    }
+
     #[test]
     fn huge_score_does_not_poison_the_weights() {
         let cfg = DtAciConfig::default();
@@ -498,11 +583,20 @@ mod tests {
         assert!(l.w.iter().all(|w| w.is_finite() && *w > 0.0));
     }
 
-    /// A walker whose true motion deviates from the CV prediction by a fixed-size noise: the issued
-    /// radius covers about 90% of the scores per horizon.
-    #[test]
-    fn coverage_approaches_ninety_percent() {
-        let mut d = DtAci::new(&DtAciConfig::default()).unwrap();
+    /// The settings that calibrate the radius as issued ([`DtAciConfig::calibration_rate`]).
+    fn calibrated() -> DtAciConfig {
+        DtAciConfig {
+            quantile_loss: true,
+            population_prior: true,
+            calibration_rate: 0.01,
+            ..DtAciConfig::default()
+        }
+    }
+
+    /// A walker whose true motion deviates from the CV prediction by a random-walk velocity:
+    /// coverage of the radius issued with each prediction, per horizon, after 500 steps.
+    fn walker_coverage(config: DtAciConfig) -> [f64; PRED_STEPS] {
+        let mut d = DtAci::new(&config).unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let mut set = PredictionSet::default();
         let mut out = RadiusSet::default();
@@ -524,17 +618,34 @@ mod tests {
             vel = vel.cap_magnitude(1.5);
             pos += vel * 0.25;
         }
-        for h in 1..=PRED_STEPS {
+        core::array::from_fn(|k| {
+            let h = k + 1;
             let (mut covered, mut n) = (0, 0);
             for t in 500..positions.len() - h {
                 n += 1;
-                if (positions[t + h] - preds[t][h - 1]).norm() <= issued[t][h - 1] {
+                if (positions[t + h] - preds[t][k]).norm() <= issued[t][k] {
                     covered += 1;
                 }
             }
-            let c = covered as f64 / n as f64;
-            assert!((c - 0.9).abs() < 0.03, "horizon {h}: coverage {c}");
-        }
+            covered as f64 / n as f64
+        })
+    }
+
+    /// The reference's learner covers about 90 %, less at long horizons (the score arrives h
+    /// steps after the radius was issued); the calibrated target covers 90 % at every horizon.
+    #[test]
+    fn coverage_approaches_ninety_percent() {
+        let reference = walker_coverage(DtAciConfig::default());
+        assert!(
+            reference.iter().all(|c| (c - 0.9).abs() < 0.03),
+            "{reference:?}"
+        );
+        assert!(reference[PRED_STEPS - 1] < 0.89, "{reference:?}");
+        let calibrated = walker_coverage(calibrated());
+        assert!(
+            calibrated.iter().all(|c| (c - 0.9).abs() < 0.005),
+            "{calibrated:?}"
+        );
     }
 
     /// Decision-time coverage of a stream of short tracks: `PEOPLE` walkers at once, each track
@@ -596,6 +707,11 @@ mod tests {
                 h + 1
             );
         }
+        let calibrated = short_track_coverage(calibrated());
+        assert!(
+            calibrated.iter().all(|c| (c - 0.9).abs() <= 0.02),
+            "calibrated: {calibrated:?}"
+        );
         // Each track starting afresh never adapts within its life.
         let restart = short_track_coverage(DtAciConfig::default());
         assert!(

@@ -80,7 +80,12 @@ fn main() -> anyhow::Result<()> {
     let mut longs = Vec::new();
     let mut header = String::from("| Figure |");
     for (name, model) in &predictors {
-        for scenario in [Scenario::InDistribution, Scenario::Rushing] {
+        for scenario in [
+            Scenario::InDistribution,
+            Scenario::Rushing,
+            Scenario::SocialForce,
+            Scenario::Groups,
+        ] {
             let h = harness(scenario, args.steps, model);
             rows.push(measure(&h, seeds(args.episodes))?);
             header += &format!(" {}, {name} |", scenario.name());
