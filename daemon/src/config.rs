@@ -2,6 +2,7 @@
 //! overrides any subset of it. Unknown fields and out-of-range values are errors naming the field.
 
 use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
 
 use anyhow::Context;
 use serde::{Deserialize, Deserializer, Serialize, Serializer};
@@ -267,15 +268,21 @@ impl Config {
     /// line there and the field. An old field name, or `policy.model = ""` for no model, loads
     /// with a warning.
     pub fn from_layers(layers: &[(&str, &str)]) -> Result<Self, ConfigError> {
-        let base = Layer {
-            origin: "embedded defaults",
-            text: DEFAULT_TOML,
-        };
+        // Parsed once per process: a load then costs the layers' parse and one read.
+        static BASE: OnceLock<Result<config::Base<'static>, ConfigError>> = OnceLock::new();
+        let base = BASE.get_or_init(|| {
+            let layer = Layer {
+                origin: "embedded defaults",
+                text: DEFAULT_TOML,
+            };
+            config::Base::parse::<Config>(layer, RENAMED)
+        });
         let layers: Vec<Layer> = layers
             .iter()
             .map(|&(origin, text)| Layer { origin, text })
             .collect();
-        let mut loaded = config::load::<Config>(base, &layers, RENAMED)?;
+        let mut loaded =
+            config::load_over::<Config>(base.as_ref().map_err(Clone::clone)?, &layers, RENAMED)?;
         if loaded.config.policy.model.as_deref() == Some(Path::new("")) {
             loaded.config.policy.model = None;
             loaded.warnings.push(

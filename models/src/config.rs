@@ -122,6 +122,31 @@ pub fn read(path: &Path) -> Result<String, ConfigError> {
     })
 }
 
+/// Built-in defaults parsed and checked once, to lay many configs over ([`load_over`]).
+#[derive(Clone, Debug)]
+pub struct Base<'a> {
+    layer: Layer<'a>,
+    table: DeTable<'a>,
+    warnings: Vec<String>,
+}
+
+impl<'a> Base<'a> {
+    /// `layer` parsed, its old names moved to their new ones, and read as a `T`.
+    pub fn parse<T: DeserializeOwned>(
+        layer: Layer<'a>,
+        renamed: &[Renamed],
+    ) -> Result<Self, ConfigError> {
+        let mut warnings = Vec::new();
+        let table = parse(layer, renamed, &mut warnings)?;
+        read_table::<T>(&table, layer)?;
+        Ok(Self {
+            layer,
+            table,
+            warnings,
+        })
+    }
+}
+
 /// `base` overlaid with each of `layers` in turn, table by table at every depth (a partial table
 /// keeps the base's other fields), then validated. After each layer the whole config is read
 /// again, so that an error names the layer that causes it and its line; a value out of range is
@@ -132,13 +157,27 @@ pub fn load<T: DeserializeOwned + Validate>(
     layers: &[Layer],
     renamed: &[Renamed],
 ) -> Result<Loaded<T>, ConfigError> {
-    let mut warnings = Vec::new();
-    let mut table = parse(base, renamed, &mut warnings)?;
-    let mut config = read_table::<T>(&table, base)?;
+    load_over(&Base::parse::<T>(base, renamed)?, layers, renamed)
+}
+
+/// [`load`] over defaults already parsed.
+pub fn load_over<T: DeserializeOwned + Validate>(
+    base: &Base,
+    layers: &[Layer],
+    renamed: &[Renamed],
+) -> Result<Loaded<T>, ConfigError> {
+    let mut warnings = base.warnings.clone();
+    let mut table = base.table.clone();
+    let mut config = None;
     for &layer in layers {
         overlay(&mut table, parse(layer, renamed, &mut warnings)?);
-        config = read_table(&table, layer)?;
+        config = Some(read_table::<T>(&table, layer)?);
     }
+    let config = match config {
+        Some(config) => config,
+        None => read_table(&table, base.layer)?,
+    };
+    let base = base.layer;
     config.validate().map_err(|e| {
         let field = e.field().unwrap_or_default().to_owned();
         let set_in = |layer: &Layer| {
