@@ -15,10 +15,14 @@ use std::time::Instant;
 use common::{SONICD, private_ipc, temp_dir};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
+use sonic_alloc_count::{CountingAlloc, heap_use_during};
 use sonic_ipc as ipc;
 use sonicd::config::Config;
 use sonicd::record::node::{RUN_METADATA, RunInfo, SimRun};
 use sonicd::record::{Recorder, RecorderConfig, read_log, read_metadata, recover};
+
+#[global_allocator]
+static GLOBAL: CountingAlloc = CountingAlloc;
 
 /// A small finished recording: run metadata, a few hundred messages in several chunks (raw
 /// channels only, which keeps it small).
@@ -160,6 +164,38 @@ fn no_damage_panics_or_passes_unseen() {
     std::fs::write(&path, &b).unwrap();
     let e = read_all(&path, &copy).unwrap_err();
     assert!(e.contains("bad.mcap"), "{e}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// A damaged length costs no more memory than the file holds: the mcap reader asks for as many
+/// bytes as a record's length says (here 200 MiB, under the reader's 256 MiB limit, in a file of
+/// 512 bytes) and sizes its buffer to the request, but only what the file still has is asked of
+/// it. The file then ends inside its header record, as a cut-off file does.
+#[test]
+fn a_damaged_length_allocates_no_more_than_the_file_holds() {
+    let dir = temp_dir("corrupt-length");
+    let mut b = recording(&dir);
+    b.truncate(512);
+    b[9..17].copy_from_slice(&(200u64 << 20).to_le_bytes());
+    let path = dir.join("long.mcap");
+    std::fs::write(&path, &b).unwrap();
+    let ((messages, truncated), used) = heap_use_during(|| {
+        let mut log = read_log(&path).unwrap();
+        (log.by_ref().count(), log.truncated())
+    });
+    assert_eq!((messages, truncated), (0, true));
+    assert!(
+        used.bytes < 1 << 20,
+        "reading asked for {} bytes",
+        used.bytes
+    );
+    let (metadata, used) = heap_use_during(|| read_metadata(&path, RUN_METADATA).unwrap());
+    assert_eq!(metadata, None);
+    assert!(
+        used.bytes < 1 << 20,
+        "reading the metadata asked for {} bytes",
+        used.bytes
+    );
     let _ = std::fs::remove_dir_all(&dir);
 }
 

@@ -12,9 +12,10 @@ use std::panic::{self, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
 use std::sync::Once;
 
-use mcap::McapError;
-use mcap::io::MessageReader;
-use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
+use mcap::sans_io::{
+    LinearReadEvent, LinearReader, LinearReaderOptions, MessageReadEvent, MessageReader,
+};
+use mcap::{McapError, Message};
 
 use super::codec::{DecodeError, Kind, LoggedMessage, RAW_ENCODING};
 use super::{RecordError, Recorder};
@@ -150,23 +151,90 @@ fn checked() -> LinearReaderOptions {
 /// channels are skipped.
 pub struct LogReader {
     path: PathBuf,
-    inner: MessageReader<BufReader<File>>,
+    inner: Messages,
     truncated: bool,
     done: bool,
     skipped: u64,
 }
 
-/// Every mcap message of `path` in file order, stopping cleanly at a missing tail.
-fn messages(path: &Path) -> Result<MessageReader<BufReader<File>>, ReadError> {
-    let file = File::open(path).map_err(|source| ReadError::Io {
-        path: path.to_path_buf(),
-        action: "opening",
-        source,
-    })?;
-    Ok(MessageReader::new_with_options(
-        BufReader::with_capacity(256 * 1024, file),
-        checked(),
-    ))
+/// A log file as the mcap crate's sans-io readers take it in. Each read is capped at the bytes the
+/// file still has: the readers size (and zero) their buffer to what they ask for, and a damaged
+/// length asks for up to [`MAX_RECORD_BYTES`], so an uncapped 100-byte file could cost a 256 MiB
+/// allocation on its way to its end. The length is measured again when the count runs out, so a
+/// file still being written is read as far as it has got.
+struct Source {
+    file: BufReader<File>,
+    pos: u64,
+    len: u64,
+}
+
+impl Source {
+    fn open(path: &Path) -> Result<Self, ReadError> {
+        let file = File::open(path).map_err(|source| ReadError::Io {
+            path: path.to_path_buf(),
+            action: "opening",
+            source,
+        })?;
+        Ok(Self {
+            file: BufReader::with_capacity(256 * 1024, file),
+            pos: 0,
+            len: 0,
+        })
+    }
+
+    /// Answers a reader's request for `need` bytes: at most what the file has left, into the
+    /// buffer `insert` gives for that many. Returns the bytes read, 0 at the end of the file.
+    fn feed<'b>(
+        &mut self,
+        need: usize,
+        insert: impl FnOnce(usize) -> &'b mut [u8],
+    ) -> io::Result<usize> {
+        if self.pos >= self.len {
+            self.len = self.file.get_ref().metadata()?.len();
+        }
+        let left = usize::try_from(self.len.saturating_sub(self.pos)).unwrap_or(usize::MAX);
+        let buf = insert(need.min(left));
+        let read = loop {
+            match self.file.read(buf) {
+                Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+                r => break r?,
+            }
+        };
+        self.pos += read as u64;
+        Ok(read)
+    }
+}
+
+/// Every mcap message of a log file in file order, checked as [`checked`] says.
+struct Messages {
+    source: Source,
+    reader: MessageReader,
+}
+
+fn messages(path: &Path) -> Result<Messages, ReadError> {
+    Ok(Messages {
+        source: Source::open(path)?,
+        reader: MessageReader::new_with_options(checked()),
+    })
+}
+
+impl Iterator for Messages {
+    type Item = Result<Message<'static>, McapError>;
+
+    fn next(&mut self) -> Option<Self::Item> {
+        loop {
+            match self.reader.next_event()? {
+                Ok(MessageReadEvent::ReadRequest(need)) => {
+                    match self.source.feed(need, |n| self.reader.insert(n)) {
+                        Ok(read) => self.reader.notify_read(read),
+                        Err(e) => return Some(Err(e.into())),
+                    }
+                }
+                Ok(MessageReadEvent::Message(msg)) => return Some(Ok(msg)),
+                Err(e) => return Some(Err(e)),
+            }
+        }
+    }
 }
 
 /// Opens a log file for reading; see [`LogReader`].
@@ -270,26 +338,19 @@ pub fn read_metadata(
         path: path.to_path_buf(),
         source,
     };
-    let mut file = File::open(path).map_err(|source| ReadError::Io {
-        path: path.to_path_buf(),
-        action: "opening",
-        source,
-    })?;
+    let mut source = Source::open(path)?;
     let mut reader = LinearReader::new_with_options(checked().with_emit_chunks(true));
     while let Some(event) = guarded(path, || reader.next_event())? {
         match event {
             Ok(LinearReadEvent::ReadRequest(need)) => {
-                let read = loop {
-                    match file.read(reader.insert(need)) {
-                        Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
-                        r => break r,
-                    }
-                };
-                let read = read.map_err(|source| ReadError::Io {
-                    path: path.to_path_buf(),
-                    action: "reading",
-                    source,
-                })?;
+                let read =
+                    source
+                        .feed(need, |n| reader.insert(n))
+                        .map_err(|source| ReadError::Io {
+                            path: path.to_path_buf(),
+                            action: "reading",
+                            source,
+                        })?;
                 reader.notify_read(read);
             }
             Ok(LinearReadEvent::Record { opcode, data }) => {
