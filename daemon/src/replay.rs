@@ -399,8 +399,12 @@ fn recording_files(log: &Path) -> Result<Vec<PathBuf>, ReplayError> {
     })
 }
 
-/// The config to replay with: the recorded one, with the file `overrides` laid over it.
-fn replay_config(info: &RunInfo, overrides: Option<&Path>) -> anyhow::Result<(Config, String)> {
+/// The config to replay with: the one recorded in `log`, with the file `overrides` laid over it.
+fn replay_config(
+    log: &Path,
+    info: &RunInfo,
+    overrides: Option<&Path>,
+) -> anyhow::Result<(Config, String)> {
     // A recording without `policy.planner` is older than the field: its model-less planner was
     // the MPC one (the built-in SoNIC policy is the default since).
     let older = info
@@ -413,7 +417,8 @@ fn replay_config(info: &RunInfo, overrides: Option<&Path>) -> anyhow::Result<(Co
         "recordings before policy.planner",
         "[policy]\nplanner = \"mpc\"\n",
     );
-    let recorded = ("the recorded config", info.config_toml.as_str());
+    let recorded_origin = format!("{}: the recorded config", log.display());
+    let recorded = (recorded_origin.as_str(), info.config_toml.as_str());
     let base: &[(&str, &str)] = if older {
         &[legacy, recorded]
     } else {
@@ -441,7 +446,7 @@ pub fn replay(log: &Path, overrides: Option<&Path>) -> anyhow::Result<Report> {
         }
         .into());
     }
-    let (cfg, config) = replay_config(&info, overrides)?;
+    let (cfg, config) = replay_config(log, &info, overrides)?;
     let mut notes = Vec::new();
     let now = model_checksum(&cfg)?;
     if now != info.model_fnv1a64 {

@@ -79,7 +79,7 @@ fn records(bytes: &[u8]) -> Vec<(usize, u8, u64)> {
 }
 
 /// Reads `path` as replay and recover do. Ok(messages) or the first error, which must be one
-/// line.
+/// line and the reader's last item.
 fn read_all(path: &Path, copy: &Path) -> Result<usize, String> {
     let one_line = |e: String| {
         assert!(!e.contains('\n'), "a multi-line error: {e}");
@@ -87,8 +87,12 @@ fn read_all(path: &Path, copy: &Path) -> Result<usize, String> {
     };
     read_metadata(path, RUN_METADATA).map_err(|e| one_line(e.to_string()))?;
     let mut n = 0;
-    for m in read_log(path).map_err(|e| one_line(e.to_string()))? {
-        m.map_err(|e| one_line(e.to_string()))?;
+    let mut log = read_log(path).map_err(|e| one_line(e.to_string()))?;
+    while let Some(m) = log.next() {
+        if let Err(e) = m {
+            assert!(log.next().is_none(), "an item after the error {e}");
+            return Err(one_line(e.to_string()));
+        }
         n += 1;
     }
     recover(path, copy).map_err(|e| one_line(e.to_string()))?;

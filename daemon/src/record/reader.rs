@@ -147,7 +147,8 @@ fn checked() -> LinearReaderOptions {
 ///
 /// A file cut off by SIGKILL (no footer, the last chunk incomplete) yields every message of its
 /// complete chunks and then ends; [`LogReader::truncated`] then says so. Damage other than a
-/// missing tail (a chunk whose CRC does not match, garbage) is an error. The `foxglove/*`
+/// missing tail (a chunk whose CRC does not match, garbage, a message that does not decode) is an
+/// error, and the last item. The `foxglove/*`
 /// channels are skipped.
 pub struct LogReader {
     path: PathBuf,
@@ -312,14 +313,14 @@ impl Iterator for LogReader {
                     expected: kind.type_name(),
                 }));
             }
-            return Some(LoggedMessage::decode(kind, &msg.data).map_err(|source| {
-                ReadError::Decode {
-                    path: self.path.clone(),
-                    topic: kind.topic(),
-                    sequence: msg.sequence,
-                    log_time_ns: msg.log_time,
-                    source,
-                }
+            let decoded = LoggedMessage::decode(kind, &msg.data);
+            self.done = decoded.is_err();
+            return Some(decoded.map_err(|source| ReadError::Decode {
+                path: self.path.clone(),
+                topic: kind.topic(),
+                sequence: msg.sequence,
+                log_time_ns: msg.log_time,
+                source,
             }));
         }
         None
