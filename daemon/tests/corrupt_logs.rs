@@ -274,8 +274,11 @@ fn the_fuzzers_reproducers_are_refused() {
         assert!(e.contains(&name), "{e}");
         let (code, stderr) = replay(&path);
         assert_eq!(code, Some(2), "{name}: {stderr}");
-        assert_eq!(stderr.lines().count(), 1, "{name}: {stderr}");
-        assert!(stderr.contains(&name), "{name}: {stderr}");
+        // Besides the error, the warnings on the recorded config (an older recording's
+        // deprecated fields), one line each.
+        let error: Vec<&str> = stderr.lines().filter(|l| !l.contains(" WARN ")).collect();
+        assert_eq!(error.len(), 1, "{name}: {stderr}");
+        assert!(error[0].contains(&name), "{name}: {stderr}");
     }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -309,7 +309,8 @@ impl Iterator for LogReader {
                 return Some(Err(ReadError::Layout {
                     path: self.path.clone(),
                     topic: msg.channel.topic.clone(),
-                    found: schema.unwrap_or("").to_owned(),
+                    // The name is the file's: escaped, so that the error stays one line.
+                    found: schema.unwrap_or("").escape_debug().to_string(),
                     expected: kind.type_name(),
                 }));
             }
