@@ -18,6 +18,9 @@ use nalgebra::Vector2;
 /// How close to a constraint's boundary a chosen velocity must lie for [`Rvo::preferred_arc`] to
 /// call the constraint binding, m/s (RVO2 computes in single precision).
 pub const BINDING_MPS: f64 = 1e-4;
+/// How close to a half turn the binding constraints' normals may spread before
+/// [`Rvo::preferred_arc`] gives up on the arc, rad.
+const HALF_TURN_MARGIN_RAD: f64 = 1e-3;
 
 /// RVO2's `RVO_EPSILON`.
 const EPSILON: f32 = 1e-5;
@@ -191,7 +194,9 @@ impl Rvo {
     /// when no constraint binds, one point when one does, an arc when two or more do. Returns the
     /// arc's ends, counterclockwise (equal when the answer is one point), or `None` when the answer
     /// says nothing: the constraints were infeasible (RVO2's third program chose), they bind from
-    /// every side, or `chosen` is faster than `pref_speed_mps` while one binds (then each ray from
+    /// every side or from nearly opposite sides (within [`HALF_TURN_MARGIN_RAD`] of a half turn,
+    /// where rounding decides which way round the arc goes), `chosen` is as fast as
+    /// `pref_speed_mps` and an edge's ray points inwards (it meets that circle twice), or `chosen` is faster than `pref_speed_mps` while one binds (then each ray from
     /// it meets the circle of that speed twice). A constraint binds when `chosen` lies within
     /// [`BINDING_MPS`] of its boundary.
     pub fn preferred_arc(
@@ -222,11 +227,15 @@ impl Rvo {
         if speed > agent.max_speed_mps - BINDING_MPS && speed > 0.0 {
             let _ = normals.push(chosen / speed);
         }
-        // Where the ray from `chosen` along `n` leaves the circle of the preferred speed.
+        // Where the ray from `chosen` along `n` leaves the circle of the preferred speed; none
+        // when `chosen` is on that circle and the ray goes in, to meet it again on the far side.
         let exit = |n: &Vector2<f64>| {
             let along = chosen.dot(n);
+            if along < 0.0 && speed > pref_speed_mps - BINDING_MPS {
+                return None;
+            }
             let disc = along * along + pref_speed_mps * pref_speed_mps - speed * speed;
-            chosen + n * (disc.max(0.0).sqrt() - along).max(0.0)
+            Some(chosen + n * (disc.max(0.0).sqrt() - along).max(0.0))
         };
         if normals.is_empty() {
             return Some([chosen; 2]);
@@ -237,14 +246,18 @@ impl Rvo {
         }
         let mean = normals.iter().sum::<Vector2<f64>>();
         match normals.len() {
-            1 => Some([exit(&normals[0]); 2]),
+            1 => exit(&normals[0]).map(|p| [p; 2]),
             _ if mean.norm() < 1e-9 => None,
             _ => {
                 // The cone's edges: the normals turned furthest either way from their mean.
                 let turn = |n: &&Vector2<f64>| (mean.x * n.y - mean.y * n.x).atan2(mean.dot(n));
                 let lo = normals.iter().min_by(|a, b| turn(a).total_cmp(&turn(b)))?;
                 let hi = normals.iter().max_by(|a, b| turn(a).total_cmp(&turn(b)))?;
-                Some([exit(lo), exit(hi)])
+                // Nearly opposite edges: the mean's direction, and so the arc's, is rounding.
+                if turn(&hi) - turn(&lo) > std::f64::consts::PI - HALF_TURN_MARGIN_RAD {
+                    return None;
+                }
+                Some([exit(lo)?, exit(hi)?])
             }
         }
     }
