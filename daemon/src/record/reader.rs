@@ -148,8 +148,7 @@ fn checked() -> LinearReaderOptions {
 /// A file cut off by SIGKILL (no footer, the last chunk incomplete) yields every message of its
 /// complete chunks and then ends; [`LogReader::truncated`] then says so. Damage other than a
 /// missing tail (a chunk whose CRC does not match, garbage, a message that does not decode) is an
-/// error, and the last item. The `foxglove/*`
-/// channels are skipped.
+/// error, and the last item. The `foxglove/*` channels are skipped.
 pub struct LogReader {
     path: PathBuf,
     inner: Messages,
