@@ -154,8 +154,9 @@ enum Command {
         /// order), instead of running the jobs.
         #[arg(long, value_name = "SCRIPT", conflicts_with = "table")]
         slurm: Option<PathBuf>,
-        /// Only gather the evaluations' JSON into OUT/table.md (the sweep's last job; before the
-        /// end, the table of the runs finished so far).
+        /// Only gather the evaluations' JSON into OUT/table.md, and with cost limits also plot SR,
+        /// ITR and NT against them in OUT/cost-limits.png (the sweep's last job; before the end,
+        /// the runs finished so far).
         #[arg(long)]
         table: bool,
     },

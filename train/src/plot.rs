@@ -1,5 +1,6 @@
 //! Training curves: CSV and a PNG of four panels (reward; cost against the limit; lambda; SR and
-//! CR), drawn with the font embedded from `sim/assets` so that no font needs to be installed.
+//! CR); the learned predictor's curves; and a sweep's SR, ITR and NT against the cost limit. Drawn
+//! with the font embedded from `sim/assets` so that no font needs to be installed.
 
 use std::path::Path;
 use std::sync::OnceLock;
@@ -9,9 +10,9 @@ use plotters::style::{FontStyle, register_font};
 
 use crate::trainer::stats::CurveRow;
 
-/// Failure to write a curve file.
+/// Failure to write a curve or plot file.
 #[derive(Debug, thiserror::Error)]
-#[error("curves {path}: {message}")]
+#[error("plot {path}: {message}")]
 pub struct PlotError {
     /// The file.
     pub path: String,
@@ -116,6 +117,7 @@ pub fn write_png(
         desc: "environment steps",
         max: x_max,
         format: |x| format!("{:.2}M", x / 1e6),
+        markers: false,
     };
     draw_panels(path, (2, 2), &x_axis, specs)
 }
@@ -149,14 +151,61 @@ pub fn write_predictor_png(
         desc: "epochs",
         max: x_max,
         format: |x| format!("{x:.1}"),
+        markers: false,
     };
     draw_panels(path, (1, 2), &x_axis, specs)
+}
+
+/// The paper's aggressiveness plot: SR (%), ITR (%) and NT (s) in `scenario` against the cost
+/// limit, one marked line per named series of `(limit, [SR, ITR, NT])` points.
+pub fn write_cost_limit_png(
+    scenario: &str,
+    series: &[(&str, Vec<(f64, [f64; 3])>)],
+    path: &Path,
+) -> Result<(), PlotError> {
+    let colours = [BLUE, RED, GREEN, MAGENTA, BLACK];
+    let x_max = series
+        .iter()
+        .flat_map(|(_, points)| points.iter().map(|p| p.0))
+        .fold(0.0, f64::max);
+    let titles = [
+        format!("SR (%), {scenario}"),
+        format!("ITR (%), {scenario}"),
+        format!("NT (s), {scenario}"),
+    ];
+    let specs: Vec<(&str, Series)> = titles
+        .iter()
+        .enumerate()
+        .map(|(k, title)| {
+            let lines = series
+                .iter()
+                .zip(colours.iter().cycle())
+                .map(|((name, points), &colour)| {
+                    (
+                        *name,
+                        colour,
+                        points.iter().map(|p| (p.0, p.1[k])).collect(),
+                    )
+                })
+                .collect();
+            (title.as_str(), lines)
+        })
+        .collect();
+    let x_axis = XAxis {
+        desc: "cost limit",
+        max: 1.1 * x_max.max(0.1),
+        format: |x| format!("{x:.1}"),
+        markers: true,
+    };
+    draw_panels(path, (1, 3), &x_axis, specs)
 }
 
 struct XAxis {
     desc: &'static str,
     max: f64,
     format: fn(&f64) -> String,
+    /// Draw each point as a dot too (for lines of a few points).
+    markers: bool,
 }
 
 /// One panel per spec on a `grid` of panels, each line with its legend.
@@ -211,6 +260,11 @@ fn draw_panels(
             .draw()
             .map_err(|e| err(e.to_string()))?;
         for (name, color, points) in series.into_iter().filter(|(_, _, p)| !p.is_empty()) {
+            if x.markers {
+                chart
+                    .draw_series(points.iter().map(|&p| Circle::new(p, 4, color.filled())))
+                    .map_err(|e| err(e.to_string()))?;
+            }
             chart
                 .draw_series(LineSeries::new(points, color.stroke_width(2)))
                 .map_err(|e| err(e.to_string()))?

@@ -115,6 +115,21 @@ pub const DONE_FILE: &str = "done";
 pub const LAYER_FILE: &str = "sweep-layer.toml";
 /// The table in the sweep's output folder.
 pub const TABLE_FILE: &str = "table.md";
+/// The plot against the cost limit, beside the table of a sweep with cost limits.
+pub const COST_LIMIT_PLOT: &str = "cost-limits.png";
+
+/// A row of the table: the runs that differ only in their seed.
+struct Row {
+    variant: Variant,
+    cost_limit: Option<f64>,
+    predictor: bool,
+    /// Runs in the row.
+    runs: usize,
+    /// Seeds of the runs whose evaluations are all there.
+    finished: Vec<u64>,
+    /// Per scenario, the per-test-seed summaries of the finished runs.
+    per_seed: Vec<Vec<Summary>>,
+}
 
 /// One training run.
 struct Training {
@@ -480,14 +495,53 @@ impl Plan {
 
     /// Writes [`Plan::table`] to `OUT/table.md` and prints it.
     fn write_table(&self) -> anyhow::Result<()> {
-        let table = self.table()?;
+        let rows = self.rows()?;
+        let table = self.table(&rows)?;
         let path = self.out.join(TABLE_FILE);
         std::fs::create_dir_all(&self.out)
             .with_context(|| format!("creating {}", self.out.display()))?;
         std::fs::write(&path, &table).with_context(|| format!("writing {}", path.display()))?;
         print!("{table}");
         println!("wrote {}", path.display());
+        if !self.spec.cost_limits.is_empty() {
+            let plot = self.out.join(COST_LIMIT_PLOT);
+            self.plot_cost_limits(&rows, &plot)?;
+            println!("wrote {}", plot.display());
+        }
         Ok(())
+    }
+
+    /// The table's rows: the runs that differ only in their seed make one row, in the order
+    /// they were expanded, with their cells over the runs whose evaluations are all there.
+    fn rows(&self) -> anyhow::Result<Vec<Row>> {
+        let mut rows: Vec<Row> = Vec::new();
+        for (i, t) in self.trainings.iter().enumerate() {
+            let row = match rows
+                .iter_mut()
+                .position(|r| r.variant == t.variant && r.cost_limit == t.cost_limit)
+            {
+                Some(k) => &mut rows[k],
+                None => {
+                    rows.push(Row {
+                        variant: t.variant,
+                        cost_limit: t.cost_limit,
+                        predictor: t.predictor.is_some(),
+                        runs: 0,
+                        finished: Vec::new(),
+                        per_seed: vec![Vec::new(); self.spec.eval.scenarios.len()],
+                    });
+                    rows.last_mut().expect("just pushed")
+                }
+            };
+            row.runs += 1;
+            if let Some(results) = self.finished_evaluations(i)? {
+                for (cell, r) in row.per_seed.iter_mut().zip(results) {
+                    cell.extend(r.per_seed);
+                }
+                row.finished.push(t.seed);
+            }
+        }
+        Ok(rows)
     }
 
     /// The markdown table of the sweep: a row per variant (and cost limit), a column per
@@ -496,7 +550,7 @@ impl Plan {
     /// JSON, as the paper reports), the published figure in brackets. A run is finished when
     /// every one of its evaluations has its JSON; each row names its finished seeds, so the
     /// table can be written while the sweep is under way.
-    fn table(&self) -> anyhow::Result<String> {
+    fn table(&self, rows: &[Row]) -> anyhow::Result<String> {
         let e = &self.spec.eval;
         let with_limits = self.trainings.iter().any(|t| t.cost_limit.is_some());
         let mut s = String::new();
@@ -524,47 +578,26 @@ impl Plan {
             if with_limits { "---|" } else { "" },
             "---|".repeat(e.scenarios.len())
         )?;
-        // Runs that differ only in their seed make one row, in the order they were expanded.
-        let mut rows: Vec<(Variant, Option<f64>, Vec<usize>)> = Vec::new();
-        for (i, t) in self.trainings.iter().enumerate() {
-            match rows
-                .iter_mut()
-                .find(|(v, c, _)| *v == t.variant && *c == t.cost_limit)
-            {
-                Some(row) => row.2.push(i),
-                None => rows.push((t.variant, t.cost_limit, vec![i])),
-            }
-        }
-        for (variant, limit, runs) in &rows {
-            let predictor = self.trainings[runs[0]].predictor.is_some();
+        for row in rows {
             let mut line = format!(
                 "| `{}` | {} |",
-                variant.name(),
-                paper_row(*variant, predictor)
+                row.variant.name(),
+                paper_row(row.variant, row.predictor)
             );
             if with_limits {
-                match limit {
+                match row.cost_limit {
                     Some(c) => write!(line, " {c} |")?,
                     None => line.push_str(" - |"),
                 }
             }
-            let mut per_scenario: Vec<Vec<Summary>> = vec![Vec::new(); e.scenarios.len()];
-            let mut finished = Vec::new();
-            for &i in runs {
-                if let Some(results) = self.finished_evaluations(i)? {
-                    for (cell, r) in per_scenario.iter_mut().zip(results) {
-                        cell.extend(r.per_seed);
-                    }
-                    finished.push(self.trainings[i].seed.to_string());
-                }
-            }
-            let of = format!("(of {})", runs.len());
-            if finished.is_empty() {
+            let of = format!("(of {})", row.runs);
+            if row.finished.is_empty() {
                 write!(line, " none {of} |")?;
             } else {
-                write!(line, " {} {of} |", finished.join(", "))?;
+                let seeds: Vec<String> = row.finished.iter().map(u64::to_string).collect();
+                write!(line, " {} {of} |", seeds.join(", "))?;
             }
-            for (scenario, per_seed) in e.scenarios.iter().zip(&per_scenario) {
+            for (scenario, per_seed) in e.scenarios.iter().zip(&row.per_seed) {
                 if per_seed.is_empty() {
                     line.push_str(" -");
                 } else {
@@ -575,7 +608,7 @@ impl Plan {
                         m.sr, d.sr, m.cr, d.cr, m.itr, d.itr
                     )?;
                 }
-                match published(*variant, predictor, scenario) {
+                match published(row.variant, row.predictor, scenario) {
                     Some([sr, cr, itr]) => write!(line, " ({sr:.2} / {cr:.2} / {itr:.2}) |")?,
                     None => line.push_str(" |"),
                 }
@@ -583,6 +616,35 @@ impl Plan {
             writeln!(s, "{line}")?;
         }
         Ok(s)
+    }
+
+    /// The paper's aggressiveness plot: SR, ITR and NT in the sweep's first scenario against the
+    /// cost limit, a line per constrained variant over its finished runs.
+    fn plot_cost_limits(&self, rows: &[Row], path: &Path) -> anyhow::Result<()> {
+        let mut lines: Vec<(&str, Vec<(f64, [f64; 3])>)> = Vec::new();
+        for row in rows {
+            let (Some(limit), Some(per_seed)) = (row.cost_limit, row.per_seed.first()) else {
+                continue;
+            };
+            if per_seed.is_empty() {
+                continue;
+            }
+            let (m, _) = Summary::mean_std(per_seed);
+            let point = (limit, [m.sr, m.itr, m.nt]);
+            match lines
+                .iter_mut()
+                .find(|(name, _)| *name == row.variant.name())
+            {
+                Some((_, points)) => points.push(point),
+                None => lines.push((row.variant.name(), vec![point])),
+            }
+        }
+        for (_, points) in &mut lines {
+            points.sort_by(|a, b| a.0.total_cmp(&b.0));
+        }
+        let scenario = &self.spec.eval.scenarios[0];
+        sonic_train::plot::write_cost_limit_png(scenario, &lines, path)?;
+        Ok(())
     }
 
     /// The evaluations of training run `i`, one per scenario in order, when every one has its

@@ -332,6 +332,10 @@ fn tiny_runs_here_and_a_finished_job_is_not_run_again() {
         table.contains("over 1 test seed (0), 2 episodes each"),
         "{table}"
     );
+    assert!(
+        !out.join("cost-limits.png").exists(),
+        "a plot without cost limits"
+    );
 
     // Again: every job is done and nothing is rewritten.
     let policy = out.join("sonic-seed-1/policy.onnx");
@@ -417,6 +421,51 @@ fn tiny_runs_here_and_a_finished_job_is_not_run_again() {
         t.contains("training job sonic-seed-1") && t.contains("remove the folder"),
         "{t}"
     );
+}
+
+#[test]
+fn a_sweep_over_cost_limits_plots_them_beside_its_table() {
+    ensure_sonic_eval();
+    let dir = scratch("cost-limits");
+    let file = dir.join("limits.toml");
+    let tiny = std::fs::read_to_string(root().join("train/sweeps/tiny.toml")).unwrap();
+    // tiny.toml's runs, one seed of a constrained and an unconstrained variant at two limits.
+    std::fs::write(
+        &file,
+        tiny.replace(
+            "variants = [\"sonic\"]\nseeds = [1, 2]",
+            "variants = [\"sonic\", \"rl-aci\"]\nseeds = [1]\ncost_limits = [1.5, 0.2]",
+        ),
+    )
+    .unwrap();
+    let out = dir.join("out");
+    let args = [
+        "sweep",
+        file.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    ok(sonic_train(&root(), &args));
+    let table = std::fs::read_to_string(out.join("table.md")).unwrap();
+    let rows: Vec<&str> = table.lines().filter(|l| l.starts_with("| `")).collect();
+    assert_eq!(rows.len(), 3, "{table}");
+    assert!(
+        rows[0].starts_with("| `sonic` | SoNIC (w/ CV) | 1.5 | 1 (of 1) |"),
+        "{table}"
+    );
+    assert!(
+        rows[1].starts_with("| `sonic` | SoNIC (w/ CV) | 0.2 | 1 (of 1) |"),
+        "{table}"
+    );
+    assert!(
+        rows[2].starts_with("| `rl-aci` | RL (w/ ACI) | - | 1 (of 1) |"),
+        "{table}"
+    );
+    // A PNG of three panels side by side (600 x 450 each).
+    let png = std::fs::read(out.join("cost-limits.png")).unwrap();
+    assert_eq!(&png[..8], b"\x89PNG\r\n\x1a\n");
+    let be = |b: &[u8]| u32::from_be_bytes(b.try_into().unwrap());
+    assert_eq!((be(&png[16..20]), be(&png[20..24])), (1800, 450));
 }
 
 #[test]
