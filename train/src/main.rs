@@ -11,7 +11,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 use sonic_models::config::{self, Layer};
 use sonic_train::learn::Learner;
 use sonic_train::net::NetConfig;
-use sonic_train::plot::{read_reference_curve, write_csv, write_png};
+use sonic_train::plot::{read_reference_curve, reward_comparison, write_csv, write_png};
 use sonic_train::{TrainConfig, Trainer, Variant, export_policy};
 use sonic_train::{fastnet, gst};
 
@@ -76,7 +76,7 @@ enum Command {
         out: PathBuf,
     },
     /// Redraw the curves of a checkpoint directory, with the reference's training curve beside
-    /// ours.
+    /// ours, and print the two training rewards at 0.25, 0.5, 1, 2, 5, 10 and 20 M steps.
     Plot {
         /// Run directory with checkpoint.toml.
         #[arg(long)]
@@ -239,7 +239,9 @@ fn main() -> anyhow::Result<()> {
             let t = Trainer::resume(&checkpoint)
                 .with_context(|| format!("loading {}", checkpoint.display()))?;
             warn(t.warnings());
-            write_png(t.curves(), &read_reference_curve(&reference)?, &out)?;
+            let reference = read_reference_curve(&reference)?;
+            write_png(t.curves(), &reference, &out)?;
+            print!("{}", reward_comparison(t.curves(), &reference));
             println!("wrote {}", out.display());
             Ok(())
         }

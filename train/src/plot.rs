@@ -75,6 +75,50 @@ pub fn read_reference_curve(path: &Path) -> Result<Vec<(f64, f64)>, PlotError> {
         .collect()
 }
 
+/// Environment steps at which [`reward_comparison`] sets a run's training reward beside the
+/// reference's.
+const COMPARED_STEPS: [f64; 7] = [0.25e6, 0.5e6, 1e6, 2e6, 5e6, 1e7, 2e7];
+/// Updates of a run averaged around each compared step count.
+const COMPARED_UPDATES: usize = 10;
+
+/// A markdown table of the training reward at 0.25, 0.5, 1, 2, 5, 10 and 20 M environment steps,
+/// as far as the run goes: the run's (the mean of the `COMPARED_UPDATES` updates nearest each step
+/// count) and the reference's (its curve interpolated linearly there).
+pub fn reward_comparison(rows: &[CurveRow], reference: &[(f64, f64)]) -> String {
+    let last = rows.last().map_or(0.0, |r| r.steps as f64);
+    let at: Vec<f64> = COMPARED_STEPS.into_iter().filter(|&x| x <= last).collect();
+    let ours = |x: f64| {
+        let mut near: Vec<&CurveRow> = rows.iter().collect();
+        near.sort_by(|a, b| {
+            (a.steps as f64 - x)
+                .abs()
+                .total_cmp(&(b.steps as f64 - x).abs())
+        });
+        let near = &near[..near.len().min(COMPARED_UPDATES)];
+        near.iter().map(|r| r.reward).sum::<f64>() / near.len() as f64
+    };
+    let theirs = |x: f64| {
+        let k = reference.partition_point(|p| p.0 < x);
+        match (k.checked_sub(1).map(|i| reference[i]), reference.get(k)) {
+            (Some(a), Some(b)) if b.0 > a.0 => Some(a.1 + (b.1 - a.1) * (x - a.0) / (b.0 - a.0)),
+            (_, Some(b)) if b.0 == x => Some(b.1),
+            _ => None,
+        }
+    };
+    let cells = |f: &dyn Fn(f64) -> Option<f64>| -> String {
+        at.iter()
+            .map(|&x| f(x).map_or(" - |".to_owned(), |v| format!(" {v:+.1} |")))
+            .collect()
+    };
+    let head: String = at.iter().map(|x| format!(" {} M |", x / 1e6)).collect();
+    format!(
+        "| training reward at |{head}\n|---|{}\n| reference (GST, std 1) |{}\n| this run |{}\n",
+        "---|".repeat(at.len()),
+        cells(&theirs),
+        cells(&|x| Some(ours(x))),
+    )
+}
+
 /// A line of a panel: its name, colour and points.
 type Series<'a> = Vec<(&'a str, RGBColor, Vec<(f64, f64)>)>;
 
@@ -317,5 +361,35 @@ mod tests {
         let e = read_reference_curve(&good).unwrap_err().to_string();
         assert!(e.contains("misc/total_timesteps"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn the_reward_comparison_averages_ten_updates_and_interpolates_the_reference() {
+        // 300 updates of 4,096 steps (1.23 M), reward = update index.
+        let rows: Vec<CurveRow> = (1..=300)
+            .map(|u| CurveRow {
+                update: u,
+                steps: 4096 * u,
+                reward: u as f64,
+                ..CurveRow::default()
+            })
+            .collect();
+        let reference = [(0.0, -20.0), (1e6, 0.0), (2e6, 10.0)];
+        let table = reward_comparison(&rows, &reference);
+        let lines: Vec<&str> = table.lines().collect();
+        assert_eq!(
+            lines[0], "| training reward at | 0.25 M | 0.5 M | 1 M |",
+            "{table}"
+        );
+        assert_eq!(lines[1], "|---|---|---|---|", "{table}");
+        assert_eq!(
+            lines[2], "| reference (GST, std 1) | -15.0 | -10.0 | +0.0 |",
+            "{table}"
+        );
+        // 0.25 M lies between updates 61 and 62: the ten nearest are 57-66, mean 61.5.
+        assert_eq!(
+            lines[3], "| this run | +61.5 | +122.5 | +244.5 |",
+            "{table}"
+        );
     }
 }
