@@ -29,7 +29,35 @@ pub struct RobotConfig {
     pub stop_within_s: f64,
     /// Margin of the person-too-close stop.
     pub person_margin_m: f64,
+    /// What the person-too-close stop stops. Absent, as in the configs recorded in logs and
+    /// checkpoints before the field existed: [`PersonStop::Always`], what they ran with (the
+    /// embedded defaults say `approaching`).
+    #[serde(default = "PersonStop::before_the_field")]
+    pub person_stop: PersonStop,
 }
+
+/// What the supervisor stops while a person is within `person_margin_m` of the robot.
+#[derive(Clone, Copy, Debug, Deserialize, Serialize, PartialEq, Eq)]
+#[serde(rename_all = "kebab-case")]
+pub enum PersonStop {
+    /// Motion that closes on the person: the stop holds while the decided velocity or the
+    /// base's measured velocity has a component towards any such person above
+    /// [`APPROACH_TOLERANCE_MPS`]; moving away (or sideways) is let through.
+    Approaching,
+    /// Any motion: the robot stands while the person is that close.
+    Always,
+}
+
+impl PersonStop {
+    /// The stop of a config written before `person_stop` existed.
+    fn before_the_field() -> Self {
+        PersonStop::Always
+    }
+}
+
+/// Closing speed on a too-close person below which [`PersonStop::Approaching`] lets a velocity
+/// through (odometry noise of a base at rest stays under it).
+pub const APPROACH_TOLERANCE_MPS: f64 = 0.02;
 
 /// Mecanum base geometry.
 #[derive(Clone, Debug, Deserialize, Serialize, PartialEq)]

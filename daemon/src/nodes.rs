@@ -19,7 +19,7 @@ use sonic_models::predictors::PredictorStage;
 use sonic_models::track::{Track, TrackSet, Tracker};
 use sonic_models::{Pose2, Scan};
 
-use crate::config::Config;
+use crate::config::{APPROACH_TOLERANCE_MPS, Config, PersonStop};
 use crate::mode::{ModeState, Target};
 
 /// Nanoseconds to seconds.
@@ -559,14 +559,21 @@ pub struct SupervisorCore {
     stale_decision_ns: u64,
     motor_timeout_ns: u64,
     too_close_m: f64,
+    person_stop: PersonStop,
     last_scan_ns: Option<u64>,
     last_predictions_ns: Option<u64>,
     last_decision_ns: Option<u64>,
     last_odom_ns: Option<u64>,
     bad_policy: bool,
-    too_close: bool,
+    /// Unit vectors from the robot towards each reported person within the margin (a person
+    /// on the robot's centre has none and is in `contact`).
+    too_close: heapless::Vec<Vector2<f64>, { ipc::MAX_PEOPLE }>,
+    contact: bool,
     estop: bool,
     robot: Vector2<f64>,
+    /// The base's measured velocity and the last decision's.
+    base_vel: Vector2<f64>,
+    decided_vel: Vector2<f64>,
     mode: u32,
     people: u32,
     seq: u64,
@@ -588,14 +595,18 @@ impl SupervisorCore {
             stale_decision_ns: ns(s.stale_decision_s),
             motor_timeout_ns: ns(s.motor_timeout_s),
             too_close_m: cfg.robot.radius_m + cfg.robot.person_margin_m,
+            person_stop: cfg.robot.person_stop,
             last_scan_ns: None,
             last_predictions_ns: None,
             last_decision_ns: None,
             last_odom_ns: None,
             bad_policy: false,
-            too_close: false,
+            too_close: heapless::Vec::new(),
+            contact: false,
             estop: false,
             robot: Vector2::zeros(),
+            base_vel: Vector2::zeros(),
+            decided_vel: Vector2::zeros(),
             mode: 0,
             people: 0,
             seq: 0,
@@ -611,9 +622,10 @@ impl SupervisorCore {
     pub fn on_odom(&mut self, odom: &ipc::Odometry) {
         self.last_odom_ns = Some(odom.header.stamp_ns);
         self.robot = v2(odom.pos_m);
+        self.base_vel = v2(odom.vel_mps);
     }
 
-    /// Tracks arrived: is anybody inside the robot's radius plus the margin?
+    /// Tracks arrived: who is inside the robot's radius plus the margin, and in which direction?
     pub fn on_tracks(&mut self, tracks: &ipc::Tracks) {
         let robot = self.robot;
         let reported = || {
@@ -621,9 +633,38 @@ impl SupervisorCore {
                 .iter()
                 .filter(|t| t.reported != 0)
         };
-        self.too_close = reported()
-            .any(|t| (v2(t.pos_m) - robot).norm() - f64::from(t.radius_m) < self.too_close_m);
+        self.too_close.clear();
+        self.contact = false;
+        for t in reported() {
+            let offset = v2(t.pos_m) - robot;
+            let dist = offset.norm();
+            if dist - f64::from(t.radius_m) < self.too_close_m {
+                match offset.try_normalize(1e-9) {
+                    // At most MAX_PEOPLE reported tracks, so there is room.
+                    Some(dir) => {
+                        let _ = self.too_close.push(dir);
+                    }
+                    None => self.contact = true,
+                }
+            }
+        }
         self.people = reported().count() as u32;
+    }
+
+    /// The person-too-close stop: somebody is within the margin and, unless the config stops
+    /// any motion, the decided or the measured velocity closes on one of them (or one stands on
+    /// the robot's centre, where no direction is away). A NaN velocity counts as closing.
+    fn person_too_close(&self) -> bool {
+        let closes = |dir: &Vector2<f64>| {
+            [self.decided_vel, self.base_vel].iter().any(|v| {
+                let speed = v.dot(dir);
+                speed > APPROACH_TOLERANCE_MPS || speed.is_nan()
+            })
+        };
+        match self.person_stop {
+            PersonStop::Always => self.contact || !self.too_close.is_empty(),
+            PersonStop::Approaching => self.contact || self.too_close.iter().any(closes),
+        }
     }
 
     /// Predictions arrived.
@@ -635,6 +676,7 @@ impl SupervisorCore {
     pub fn on_decision(&mut self, d: &ipc::Decision) {
         self.last_decision_ns = Some(d.header.stamp_ns);
         self.bad_policy = d.policy_ok == 0;
+        self.decided_vel = v2(d.vel_mps);
         self.mode = d.mode;
     }
 
@@ -668,7 +710,7 @@ impl SupervisorCore {
                 age(now_ns, self.last_odom_ns) > self.motor_timeout_ns,
             ),
             (BadPolicyOutput, self.bad_policy),
-            (PersonTooClose, self.too_close),
+            (PersonTooClose, self.person_too_close()),
             (Estop, self.estop),
         ]
         .into_iter()

@@ -33,8 +33,8 @@ pub struct StackConfig {
     /// Observations from the simulated RPLIDAR through the detector, the tracker, the predictor
     /// and DtACI, as the decision node gets them (off: the people in sensor range as they are).
     pub perception: bool,
-    /// The supervisor's stop when a tracked person comes within the robot's radius plus
-    /// `robot.person_margin_m`.
+    /// The supervisor's stop while a tracked person is within the robot's radius plus
+    /// `robot.person_margin_m` (of the motion `robot.person_stop` says).
     pub person_stop: bool,
     /// The robot, as `[robot]` of `config/sonicd.toml` (whose values are the defaults).
     pub robot: RobotConfig,

@@ -82,11 +82,15 @@ const COMPARED_STEPS: [f64; 7] = [0.25e6, 0.5e6, 1e6, 2e6, 5e6, 1e7, 2e7];
 const COMPARED_UPDATES: usize = 10;
 
 /// A markdown table of the training reward at 0.25, 0.5, 1, 2, 5, 10 and 20 M environment steps,
-/// as far as the run goes: the run's (the mean of the `COMPARED_UPDATES` updates nearest each step
+/// as far as the run goes (within 1 %): the run's (the mean of the `COMPARED_UPDATES` updates nearest each step
 /// count) and the reference's (its curve interpolated linearly there).
 pub fn reward_comparison(rows: &[CurveRow], reference: &[(f64, f64)]) -> String {
+    // A run of N M steps ends a fraction of an update short of them (whole updates).
     let last = rows.last().map_or(0.0, |r| r.steps as f64);
-    let at: Vec<f64> = COMPARED_STEPS.into_iter().filter(|&x| x <= last).collect();
+    let at: Vec<f64> = COMPARED_STEPS
+        .into_iter()
+        .filter(|&x| x <= 1.01 * last)
+        .collect();
     let ours = |x: f64| {
         let mut near: Vec<&CurveRow> = rows.iter().collect();
         near.sort_by(|a, b| {
