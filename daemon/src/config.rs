@@ -25,6 +25,11 @@ pub struct RobotConfig {
     pub max_speed_mps: f64,
     /// Comfort acceleration limit.
     pub max_accel_mps2: f64,
+    /// Deceleration limit of normal driving: how fast each axis may slow towards rest. Absent,
+    /// as in the configs recorded before the field existed: `max_accel_mps2` (see
+    /// [`RobotConfig::decel_mps2`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_decel_mps2: Option<f64>,
     /// Stops reach zero within this time.
     pub stop_within_s: f64,
     /// Margin of the person-too-close stop.
@@ -34,6 +39,13 @@ pub struct RobotConfig {
     /// embedded defaults say `approaching`).
     #[serde(default = "PersonStop::before_the_field")]
     pub person_stop: PersonStop,
+}
+
+impl RobotConfig {
+    /// The deceleration limit in force: `max_decel_mps2`, or `max_accel_mps2` where left out.
+    pub fn decel_mps2(&self) -> f64 {
+        self.max_decel_mps2.unwrap_or(self.max_accel_mps2)
+    }
 }
 
 /// What the supervisor stops while a person is within `person_margin_m` of the robot.
@@ -337,6 +349,9 @@ impl Config {
         check_range("robot.radius_m", r.radius_m, 0.05, 2.0)?;
         check_range("robot.max_speed_mps", r.max_speed_mps, 0.0, 3.0)?;
         check_range("robot.max_accel_mps2", r.max_accel_mps2, 0.01, 20.0)?;
+        if let Some(d) = r.max_decel_mps2 {
+            check_range("robot.max_decel_mps2", d, 0.01, 20.0)?;
+        }
         check_range("robot.stop_within_s", r.stop_within_s, 0.01, 2.0)?;
         check_range("robot.person_margin_m", r.person_margin_m, 0.0, 2.0)?;
         let b = &self.base;
@@ -532,6 +547,7 @@ mod tests {
             ("[modes]\ninitial = \"dance\"\n", "modes.initial"),
             ("[policy]\nplanner = \"rrt\"\n", "planner"),
             ("[robot]\nstop_within_s = 0.05\n", "robot.stop_within_s"),
+            ("[robot]\nmax_decel_mps2 = 0.0\n", "robot.max_decel_mps2"),
             (
                 "[realtime]\nfifo_priority = 120\n",
                 "realtime.fifo_priority",

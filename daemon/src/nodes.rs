@@ -737,10 +737,28 @@ impl SupervisorCore {
     }
 }
 
+/// One axis's velocity one control period after `cur` on the way to `target`: a change that
+/// slows the axis towards rest by at most `down`, one that speeds it up by at most `up`; a
+/// reversal spends the period's first part braking to rest and the rest speeding up. With
+/// `down == up`, the change clamped to `up` (as before `max_decel_mps2` existed, bit for bit).
+pub fn comfort_step(cur: f64, target: f64, up: f64, down: f64) -> f64 {
+    let change = target - cur;
+    if cur * change >= 0.0 || down == up {
+        return cur + change.clamp(-up, up);
+    }
+    let to_rest = cur.abs();
+    if change.abs() <= to_rest || to_rest >= down {
+        return cur - cur.signum() * change.abs().min(down);
+    }
+    let left = up - to_rest * (up / down);
+    target.clamp(-left, left)
+}
+
 /// Clipping, smoothing and Mecanum kinematics towards the base (the actuation node).
 pub struct ActuationCore {
     actuator: sonic_models::actuation::Actuator,
     comfort_step_mps: f64,
+    decel_step_mps: f64,
     smoothed: Vector2<f64>,
     out: sonic_models::actuation::ActuatorOutput,
     seq: u64,
@@ -752,6 +770,7 @@ impl ActuationCore {
         Ok(Self {
             actuator: sonic_models::actuation::Actuator::new(&cfg.actuator())?,
             comfort_step_mps: cfg.robot.max_accel_mps2 * cfg.actuation_period_s(),
+            decel_step_mps: cfg.robot.decel_mps2() * cfg.actuation_period_s(),
             smoothed: Vector2::zeros(),
             out: Default::default(),
             seq: 0,
@@ -784,9 +803,11 @@ impl ActuationCore {
             Vector2::zeros()
         };
         let input = if faults == 0 && target.x.is_finite() && target.y.is_finite() {
-            let step = self.comfort_step_mps;
-            let d = target - self.smoothed;
-            self.smoothed + Vector2::new(d.x.clamp(-step, step), d.y.clamp(-step, step))
+            let (up, down) = (self.comfort_step_mps, self.decel_step_mps);
+            Vector2::new(
+                comfort_step(self.smoothed.x, target.x, up, down),
+                comfort_step(self.smoothed.y, target.y, up, down),
+            )
         } else {
             Vector2::zeros()
         };

@@ -399,30 +399,47 @@ fn recording_files(log: &Path) -> Result<Vec<PathBuf>, ReplayError> {
     })
 }
 
+/// What a recorded config that lacks a later field ran with, as a layer under it (the embedded
+/// defaults would give today's): without `policy.planner` the model-less planner was the MPC one
+/// (the built-in SoNIC policy is the default since); without `robot.person_stop` the stop held
+/// any motion; without `robot.max_decel_mps2` slowing was limited as speeding up.
+fn older_fields(recorded: &str) -> String {
+    let table = recorded.parse::<toml::Table>().unwrap_or_default();
+    let field = |section: &str, name: &str| table.get(section).and_then(|t| t.get(name)).cloned();
+    let mut text = String::new();
+    if field("policy", "planner").is_none() {
+        text.push_str("[policy]\nplanner = \"mpc\"\n");
+    }
+    let mut robot = String::new();
+    if field("robot", "person_stop").is_none() {
+        robot.push_str("person_stop = \"always\"\n");
+    }
+    if field("robot", "max_decel_mps2").is_none()
+        && let Some(accel) = field("robot", "max_accel_mps2")
+    {
+        robot.push_str(&format!("max_decel_mps2 = {accel}\n"));
+    }
+    if !robot.is_empty() {
+        text.push_str("[robot]\n");
+        text.push_str(&robot);
+    }
+    text
+}
+
 /// The config to replay with: the one recorded in `log`, with the file `overrides` laid over it.
 fn replay_config(
     log: &Path,
     info: &RunInfo,
     overrides: Option<&Path>,
 ) -> anyhow::Result<(Config, String)> {
-    // A recording without `policy.planner` is older than the field: its model-less planner was
-    // the MPC one (the built-in SoNIC policy is the default since).
-    let older = info
-        .config_toml
-        .parse::<toml::Table>()
-        .ok()
-        .and_then(|t| t.get("policy")?.get("planner").cloned())
-        .is_none();
-    let legacy = (
-        "recordings before policy.planner",
-        "[policy]\nplanner = \"mpc\"\n",
-    );
     let recorded_origin = format!("{}: the recorded config", log.display());
+    let legacy_text = older_fields(&info.config_toml);
+    let legacy = ("recordings before later fields", legacy_text.as_str());
     let recorded = (recorded_origin.as_str(), info.config_toml.as_str());
-    let base: &[(&str, &str)] = if older {
-        &[legacy, recorded]
-    } else {
+    let base: &[(&str, &str)] = if legacy_text.is_empty() {
         &[recorded]
+    } else {
+        &[legacy, recorded]
     };
     let Some(path) = overrides else {
         return Ok((Config::from_layers(base)?, "as recorded".to_owned()));
@@ -786,5 +803,19 @@ mod tests {
         let files = recording_files(&dir.join("run.mcap")).unwrap();
         assert_eq!(files, [dir.join("run.mcap"), dir.join("run-0001.mcap")]);
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_recorded_config_without_later_fields_replays_with_what_it_ran_with() {
+        let old = "[robot]\nmax_accel_mps2 = 1.5\n[policy]\nplanner = \"sonic\"\n";
+        let layers = [("legacy", older_fields(old)), ("recorded", old.to_owned())];
+        let layers: Vec<(&str, &str)> = layers.iter().map(|(o, t)| (*o, t.as_str())).collect();
+        let cfg = Config::from_layers(&layers).unwrap();
+        assert_eq!(cfg.robot.person_stop, crate::config::PersonStop::Always);
+        assert_eq!(cfg.robot.decel_mps2(), 1.5);
+        assert_eq!(cfg.policy.planner, crate::config::BuiltIn::Sonic);
+        // A config recorded today has every field: nothing is laid under it.
+        let now = Config::embedded().unwrap().to_toml().unwrap();
+        assert_eq!(older_fields(&now), "");
     }
 }
