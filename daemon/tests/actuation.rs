@@ -47,7 +47,8 @@ fn slowing_uses_the_deceleration_limit_and_speeding_up_the_acceleration_limit() 
     // A reversal brakes to rest at 5 m/s2, then speeds up at 2.5: 7 + 14 periods, not 28.
     let v = ramp("", [0.7, 0.0], [-0.7, 0.0], 40);
     assert_eq!(periods_to(&v, 40, -0.7), 21, "{v:?}");
-    // Left out (configs recorded before the field), slowing is limited as speeding up.
+    // Set equal to max_accel_mps2 (what a config without the field gets), slowing is limited
+    // as speeding up.
     let v = ramp(
         "[robot]\nmax_decel_mps2 = 2.5\n",
         [0.7, 0.0],
